@@ -1,0 +1,45 @@
+# pedmtl_ros: `make test` and `make demo` set everything up from a fresh clone.
+SHELL := /bin/bash
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.requirements-stamp
+BUILD_STAMP := install/.colcon-stamp
+SOURCES := $(shell find pedmtl_ros config resource -type f -not -name '*.pyc' 2>/dev/null) \
+	setup.py setup.cfg package.xml
+
+# the venv is an ament prefix (message packages, rclpy); so is the colcon install
+export AMENT_PREFIX_PATH := $(CURDIR)/install/pedmtl_ros:$(CURDIR)/$(VENV)
+export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
+export PYTHONUNBUFFERED := 1
+
+.PHONY: install test demo bench lint clean
+
+install: $(BUILD_STAMP)
+
+$(STAMP): requirements.txt
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@touch $(VENV)/COLCON_IGNORE
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt
+	@touch $@
+
+$(BUILD_STAMP): $(STAMP) $(SOURCES)
+	$(VENV)/bin/colcon --log-base log build --paths . --build-base build \
+		--install-base install --event-handlers console_direct-
+	@touch $@
+
+test: install
+	$(PY) -m pytest -q test
+
+demo: install
+	$(PY) -m pedmtl_ros.cli arch --config paper
+	$(PY) -m pedmtl_ros.cli arch --config edge
+
+bench: install
+	@echo 'pedmtl bench lands with the benchmarks issue; nothing to run yet'
+
+lint: install
+	$(PY) -m pytest -q test/test_flake8.py test/test_pep257.py
+
+clean:
+	rm -rf build install log out

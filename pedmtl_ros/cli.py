@@ -1,0 +1,176 @@
+"""The ``pedmtl`` command line: one verb per task (no ROS imports here)."""
+
+import argparse
+import json
+from pathlib import Path
+import sys
+
+from pedmtl_ros.errors import InputError, PedmtlError
+
+
+def _read_rgb(path):
+    """
+    Read an image file as RGB.
+
+    :param path: the image
+    :returns: ``[H, W, 3]`` uint8 RGB
+    :raises InputError: when it is missing or not a decodable image
+    """
+    import cv2
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(str(path), 'no such image file')
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise InputError(str(path), 'not a decodable image')
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def _load_detector(args):
+    """
+    Build the detector a ``detect`` call names.
+
+    :param args: parsed arguments with ``cfg``, ``weights``, ``checkpoint``, ``names``
+    :returns: ``(detector, class_names)``
+    :raises PedmtlError: when a file is missing or does not fit
+    """
+    from pedmtl_ros.config import read_names
+    if args.checkpoint:
+        from pedmtl_ros.checkpoint import load_checkpoint
+        loaded = load_checkpoint(args.checkpoint, args.device)
+        detector = loaded['model'].detector
+        names = loaded['config'].class_names
+    else:
+        from pedmtl_ros.model.darknet_cfg import read_cfg
+        from pedmtl_ros.model.darknet_weights import load_darknet_weights
+        from pedmtl_ros.model.yolov2 import YOLOv2
+        text, _ = read_cfg(args.cfg)
+        detector = YOLOv2(text, source=args.cfg)
+        load_darknet_weights(detector.net, args.weights)
+        detector.to(args.device).eval()
+        names_file = Path(args.names) if args.names else Path(args.cfg).with_suffix('.names')
+        names = read_names(names_file) if (args.names or names_file.is_file()) else ()
+    if args.names and args.checkpoint:
+        names = read_names(args.names)
+    if len(names) != detector.num_classes:
+        names = tuple(f'class_{i}' for i in range(detector.num_classes))
+    return detector, names
+
+
+def cmd_detect(args):
+    """
+    Run ``pedmtl detect``.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.inference import detect, resolve_device
+    resolve_device(args.device)
+    image = _read_rgb(args.image)
+    detector, names = _load_detector(args)
+    found = detect(detector, image, args.conf, args.nms, args.device)
+    rows = [{'box': [round(v, 2) for v in box], 'score': round(score, 4), 'class_id': label,
+             'class_name': names[label]}
+            for box, score, label in zip(found.boxes.tolist(), found.scores.tolist(),
+                                         found.labels.tolist())]
+    if args.json:
+        print(json.dumps(rows))
+    else:
+        print(f'{len(rows)} detections in {args.image} ({image.shape[1]}x{image.shape[0]})')
+        for row in rows:
+            x1, y1, x2, y2 = row['box']
+            print(f'{row["class_name"]:>14s} {row["score"]:.3f}  '
+                  f'[{x1:.1f}, {y1:.1f}, {x2:.1f}, {y2:.1f}]')
+    return 0
+
+
+def cmd_arch(args):
+    """
+    Run ``pedmtl arch``: print the network's layers, shapes and parameter counts.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.config import PRESETS, preset
+    from pedmtl_ros.model.darknet_cfg import read_cfg
+    from pedmtl_ros.model.multitask import MultitaskNet
+    from pedmtl_ros.model.yolov2 import YOLOv2
+    if args.config in PRESETS:
+        model = MultitaskNet(preset(args.config, tap_layer=args.layer))
+        detector, head = model.detector, model.intent
+    else:
+        detector, head = YOLOv2(read_cfg(args.config)[0], args.layer, args.config), None
+    conv = 0
+    print(f'input 3x{detector.input_size[0]}x{detector.input_size[1]}')
+    for index, (kind, shape) in enumerate(zip(detector.net.kinds, detector.net.shapes)):
+        conv += kind == 'convolutional'
+        tag = ''
+        if kind == 'convolutional':
+            tag = f'conv {conv}' + ('  <- tap' if conv == args.layer else '')
+        print(f'{index:3d} {kind:14s} {shape[0]:5d}x{shape[1]}x{shape[2]}  {tag}')
+    floats = sum(t.numel() for t in detector.state_dict().values())
+    print(f'detector: {sum(p.numel() for p in detector.parameters()):,} parameters, '
+          f'{floats:,} floats in Darknet weights; grid {detector.grid[0]}x{detector.grid[1]}, '
+          f'A={detector.num_anchors}, C={detector.num_classes}')
+    if head is not None:
+        print(f'intention head: {len(head.cells)}-layer ConvLSTM on conv {args.layer} '
+              f'({detector.tap_channels}x{detector.grid[0]}x{detector.grid[1]}), '
+              f'{sum(p.numel() for p in head.parameters()):,} parameters, output '
+              f'{head.num_anchors}x{head.num_intents}x{detector.grid[0]}x{detector.grid[1]}')
+    return 0
+
+
+def build_parser():
+    """
+    Build the argument parser.
+
+    :returns: an ``argparse.ArgumentParser``
+    """
+    parser = argparse.ArgumentParser(prog='pedmtl', description=__doc__)
+    verbs = parser.add_subparsers(dest='verb', required=True)
+
+    detect = verbs.add_parser('detect', help='detect objects in one image')
+    detect.add_argument('image', help='an image file (anything OpenCV reads)')
+    source = detect.add_mutually_exclusive_group(required=True)
+    source.add_argument('--cfg', help='a Darknet cfg (needs --weights)')
+    source.add_argument('--checkpoint', help='a pedmtl_ros .safetensors checkpoint')
+    detect.add_argument('--weights', help='Darknet .weights for --cfg')
+    detect.add_argument('--names', help='class names, one per line (default: CFG.names)')
+    detect.add_argument('--conf', type=float, default=0.25, help='minimum score (0.25)')
+    detect.add_argument('--nms', type=float, default=0.45,
+                        help='NMS IoU threshold; 1.0 disables suppression (0.45)')
+    detect.add_argument('--device', default='cpu', help='cpu or cuda (cpu)')
+    detect.add_argument('--json', action='store_true', help='print a JSON array')
+    detect.set_defaults(func=cmd_detect)
+
+    arch = verbs.add_parser('arch', help='print the layers and sizes of a network')
+    arch.add_argument('--config', default='paper', help='paper, edge, or a Darknet cfg file')
+    arch.add_argument('--layer', type=int, default=18, help='tapped conv layer (18)')
+    arch.set_defaults(func=cmd_arch)
+    return parser
+
+
+def main(argv=None):
+    """
+    Run the command line.
+
+    :param argv: arguments (default: ``sys.argv[1:]``)
+    :returns: the exit code: 0 on success, 2 on a usage or input error
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, 'cfg', None) and not args.weights:
+        parser.error('--cfg needs --weights')
+    for name in ('conf', 'nms'):
+        value = getattr(args, name, None)
+        if value is not None and not 0.0 <= value <= 1.0:
+            parser.error(f'--{name} must lie in [0, 1], got {value}')
+    try:
+        return args.func(args)
+    except (PedmtlError, ValueError) as exc:
+        print(f'pedmtl: error: {exc}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())

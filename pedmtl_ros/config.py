@@ -1,0 +1,156 @@
+"""
+The one source of model configuration: a frozen dataclass, stored in every checkpoint.
+
+ROS parameters carry only runtime knobs; everything that shapes the network lives here, and
+inference rebuilds the model from the copy inside the checkpoint.
+"""
+
+from dataclasses import asdict, dataclass, fields
+import json
+import os
+from pathlib import Path
+import sys
+
+from pedmtl_ros.errors import ConfigError
+
+PACKAGE = 'pedmtl_ros'
+PRESETS = {'paper': 'pedmtl-yolov2.cfg', 'edge': 'pedmtl-yolov2-edge.cfg'}
+PIE_CLASSES = ('pedestrian', 'crosswalk', 'vehicle', 'traffic_light')
+INTENT_NOT_CROSSING = 0
+INTENT_CROSSING = 1
+INTENT_UNKNOWN = 255
+
+
+def config_dir():
+    """
+    Locate the package's ``config/`` directory without ROS.
+
+    Searched in order: ``$PEDMTL_CONFIG_DIR``; the source checkout (``config/`` beside the
+    package); the install prefix's ``share/pedmtl_ros/config`` (colcon or pip layouts).
+
+    :returns: the directory
+    :raises ConfigError: when none exists
+    """
+    here = Path(__file__).resolve().parent
+    candidates = []
+    if os.environ.get('PEDMTL_CONFIG_DIR'):
+        candidates.append(Path(os.environ['PEDMTL_CONFIG_DIR']))
+    candidates.append(here.parent / 'config')
+    # <prefix>/lib/pythonX.Y/site-packages/pedmtl_ros -> <prefix>/share/pedmtl_ros/config
+    if len(here.parents) > 3:
+        candidates.append(here.parents[3] / 'share' / PACKAGE / 'config')
+    candidates.append(Path(sys.prefix) / 'share' / PACKAGE / 'config')
+    for candidate in candidates:
+        if (candidate / PRESETS['paper']).is_file():
+            return candidate
+    raise ConfigError(PACKAGE, 'config directory not found (set PEDMTL_CONFIG_DIR); looked in '
+                               + ', '.join(str(c) for c in candidates))
+
+
+def read_names(path):
+    """
+    Read a Darknet ``.names`` file, one class per line.
+
+    :param path: the file
+    :returns: a tuple of class names
+    :raises ConfigError: when the file cannot be read
+    """
+    try:
+        lines = Path(path).read_text(encoding='utf-8').splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(str(path), f'cannot read class names ({exc})') from None
+    return tuple(line.strip() for line in lines if line.strip())
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """
+    Everything that shapes the multitask network.
+
+    :param cfg_text: the Darknet cfg of the primary network, verbatim
+    :param class_names: one name per detector class; ``pedestrian`` must be among them
+    :param tap_layer: the 1-based conv layer feeding the auxiliary network (paper: 18)
+    :param seq_len: ``T``, the frames in the intention window (paper: 15)
+    :param lstm_hidden: hidden channels of each ConvLSTM layer (paper: three layers)
+    :param lstm_kernel: the ConvLSTM kernel size (odd)
+    :param num_intents: ``N_I`` (2: not crossing, crossing)
+    :param name: a label for the preset or experiment
+    """
+
+    cfg_text: str
+    class_names: tuple = PIE_CLASSES
+    tap_layer: int = 18
+    seq_len: int = 15
+    lstm_hidden: tuple = (64, 64, 64)
+    lstm_kernel: int = 3
+    num_intents: int = 2
+    name: str = 'custom'
+
+    def __post_init__(self):
+        """
+        Check the values.
+
+        :raises ValueError: when a value is out of range
+        """
+        object.__setattr__(self, 'class_names', tuple(self.class_names))
+        object.__setattr__(self, 'lstm_hidden', tuple(int(h) for h in self.lstm_hidden))
+        if 'pedestrian' not in self.class_names:
+            raise ValueError(f'class_names {self.class_names} must include "pedestrian"')
+        if self.seq_len < 1 or self.tap_layer < 1 or self.num_intents != 2:
+            raise ValueError('seq_len and tap_layer must be >= 1 and num_intents must be 2')
+        if not self.lstm_hidden or min(self.lstm_hidden) < 1 or self.lstm_kernel % 2 == 0:
+            raise ValueError('lstm_hidden must be positive and lstm_kernel odd')
+
+    @property
+    def pedestrian_class(self):
+        """
+        Give the detector class id of pedestrians.
+
+        :returns: the index of ``pedestrian`` in ``class_names``
+        """
+        return self.class_names.index('pedestrian')
+
+    def to_json(self):
+        """
+        Serialise for a checkpoint.
+
+        :returns: a JSON string
+        """
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text):
+        """
+        Rebuild from :meth:`to_json` output.
+
+        :param text: the JSON string
+        :returns: a :class:`ModelConfig`
+        :raises ValueError: when the JSON is malformed or has unknown keys
+        """
+        data = json.loads(text)
+        if not isinstance(data, dict):
+            raise ValueError('model config JSON must be an object')
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f'unknown model config keys: {sorted(unknown)}')
+        return cls(**data)
+
+
+def preset(name, **overrides):
+    """
+    Build a shipped configuration.
+
+    :param name: ``paper`` (640x360 YOLOv2, Darknet-19 widths) or ``edge`` (scaled widths)
+    :param overrides: :class:`ModelConfig` fields to change, e.g. ``tap_layer=17``
+    :returns: a :class:`ModelConfig`
+    :raises ValueError: for an unknown preset name
+    """
+    if name not in PRESETS:
+        raise ValueError(f'unknown preset {name!r}; choose from {sorted(PRESETS)}')
+    text = (config_dir() / PRESETS[name]).read_text(encoding='utf-8')
+    hidden = (64, 64, 64) if name == 'paper' else (32, 32, 32)
+    values = {'cfg_text': text, 'class_names': PIE_CLASSES, 'lstm_hidden': hidden,
+              'name': name}
+    values.update(overrides)
+    return ModelConfig(**values)

@@ -1,0 +1,238 @@
+"""
+The streaming engine: a ring buffer of tapped features and the two heads in parallel threads.
+
+Per frame the shared trunk runs once, up to the tapped conv layer. Its output enters a
+``T``-frame ring buffer kept on the compute device. Then the rest of the detector and the
+ConvLSTM head over the buffered window run in two threads at once, and each detected
+pedestrian takes the intention of its own grid cell and anchor. Until ``T`` frames are
+buffered, intention is unknown. No ROS here.
+"""
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+import math
+import time
+
+from pedmtl_ros.config import INTENT_CROSSING, INTENT_NOT_CROSSING, INTENT_UNKNOWN
+from pedmtl_ros.inference import detections_from_raw, preprocess, resolve_device
+from pedmtl_ros.model.multitask import associate, intention_probs
+import torch
+
+
+class FeatureRing:
+    """A fixed-capacity ring of feature maps, preallocated on the device."""
+
+    def __init__(self, capacity, shape, device='cpu', dtype=torch.float32):
+        """
+        Allocate the buffer.
+
+        :param capacity: ``T``, the number of frames kept
+        :param shape: ``(C, H, W)`` of one feature map
+        :param device: where the buffer lives
+        :param dtype: its element type
+        :raises ValueError: for a capacity below 1
+        """
+        if capacity < 1:
+            raise ValueError(f'capacity must be >= 1, got {capacity}')
+        self.capacity = capacity
+        self.data = torch.zeros((capacity,) + tuple(shape), device=device, dtype=dtype)
+        self.count = 0
+        self.next = 0
+
+    def __len__(self):
+        """
+        Count the buffered frames.
+
+        :returns: ``min(pushed since reset, capacity)``
+        """
+        return min(self.count, self.capacity)
+
+    @property
+    def full(self):
+        """
+        Tell whether ``capacity`` frames are buffered.
+
+        :returns: ``True`` once full
+        """
+        return self.count >= self.capacity
+
+    def push(self, features):
+        """
+        Add the newest frame, overwriting the oldest when full.
+
+        :param features: ``[C, H, W]``
+        :raises ValueError: when the shape differs from the buffer's
+        """
+        if features.shape != self.data.shape[1:]:
+            raise ValueError(f'feature shape {tuple(features.shape)} differs from the ring buffer '
+                             f'{tuple(self.data.shape[1:])}')
+        self.data[self.next].copy_(features)
+        self.next = (self.next + 1) % self.capacity
+        self.count += 1
+
+    def ordered(self):
+        """
+        Return the buffered frames oldest first.
+
+        :returns: ``[len(self), C, H, W]`` (a copy when the ring has wrapped)
+        """
+        if not self.full:
+            return self.data[:self.count]
+        if self.next == 0:
+            return self.data
+        return torch.cat([self.data[self.next:], self.data[:self.next]])
+
+    def reset(self):
+        """Forget every buffered frame."""
+        self.count = 0
+        self.next = 0
+
+
+@dataclass(frozen=True)
+class PedestrianRecord:
+    """
+    One detected pedestrian.
+
+    :param box: ``(x1, y1, x2, y2)`` in source-image pixels
+    :param score: detection score
+    :param p_cross: crossing probability, NaN while intention is unknown
+    :param intent: 1 crossing, 0 not crossing, 255 unknown
+    :param cell: ``(row i, col j, anchor k)`` of the grid cell it came from
+    """
+
+    box: tuple
+    score: float
+    p_cross: float
+    intent: int
+    cell: tuple
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """
+    The engine's output for one frame.
+
+    :param pedestrians: a tuple of :class:`PedestrianRecord`
+    :param detections: all classes' :class:`~pedmtl_ros.model.postprocess.Detections`
+    :param intent_ready: whether the window was full, so intention is known
+    :param buffer_fill: frames in the ring buffer
+    :param timings: ``{stage: (start, end)}`` in ``time.perf_counter`` seconds
+    """
+
+    pedestrians: tuple
+    detections: object
+    intent_ready: bool
+    buffer_fill: int
+    timings: dict
+
+
+class StreamingEngine:
+    """Run the multitask network frame by frame."""
+
+    def __init__(self, model, device='cpu', conf_threshold=0.25, nms_threshold=0.45,
+                 intent_threshold=0.5, parallel=True):
+        """
+        Prepare the model, the ring buffer and the two head threads.
+
+        :param model: a :class:`~pedmtl_ros.model.multitask.MultitaskNet`
+        :param device: ``cpu`` or ``cuda[:N]``
+        :param conf_threshold: minimum detection score
+        :param nms_threshold: NMS IoU threshold
+        :param intent_threshold: ``p_cross`` at or above which intent is "crossing"
+        :param parallel: run the two heads in parallel threads (``False``: one after the other)
+        :raises ValueError: for a bad device or threshold
+        """
+        if not 0.0 <= intent_threshold <= 1.0:
+            raise ValueError(f'intent_threshold must lie in [0, 1], got {intent_threshold}')
+        self.device = resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.detector = model.detector
+        self.conf_threshold = conf_threshold
+        self.nms_threshold = nms_threshold
+        self.intent_threshold = intent_threshold
+        self.pedestrian_class = model.config.pedestrian_class
+        shape = (self.detector.tap_channels,) + tuple(self.detector.grid)
+        self.ring = FeatureRing(model.config.seq_len, shape, self.device)
+        self.pool = ThreadPoolExecutor(2, thread_name_prefix='pedmtl-head') if parallel else None
+
+    def reset(self):
+        """Empty the ring buffer: intention is unknown until it refills."""
+        self.ring.reset()
+
+    def close(self):
+        """Stop the head threads."""
+        if self.pool is not None:
+            self.pool.shutdown(wait=True)
+            self.pool = None
+
+    def __enter__(self):
+        """
+        Use the engine as a context manager.
+
+        :returns: the engine
+        """
+        return self
+
+    def __exit__(self, *exc):
+        """Close the engine."""
+        self.close()
+
+    @staticmethod
+    def _timed(name, timings, function, *args):
+        with torch.inference_mode():
+            start = time.perf_counter()
+            result = function(*args)
+            timings[name] = (start, time.perf_counter())
+        return result
+
+    def _intent_head(self, window):
+        return self.model.intent(window.unsqueeze(0))
+
+    def process(self, image):
+        """
+        Process one frame.
+
+        :param image: ``[H, W, 3]`` uint8 RGB, any size (boxes come back in its pixels)
+        :returns: a :class:`FrameResult`
+        :raises ValueError: when the image is not ``[H, W, 3]`` uint8
+        """
+        timings = {}
+        with torch.inference_mode():
+            start = time.perf_counter()
+            x = preprocess(image, self.detector.input_size, self.device)
+            tap, cache = self.detector.trunk(x)
+            self.ring.push(tap[0])
+            timings['trunk'] = (start, time.perf_counter())
+            ready = self.ring.full
+            window = self.ring.ordered() if ready else None
+        jobs = [('detector', self.detector.rest, cache)]
+        if ready:
+            jobs.append(('intent', self._intent_head, window))
+        if self.pool is not None:
+            futures = [self.pool.submit(self._timed, name, timings, fn, arg)
+                       for name, fn, arg in jobs]
+            outputs = [future.result() for future in futures]
+        else:
+            outputs = [self._timed(name, timings, fn, arg) for name, fn, arg in jobs]
+        with torch.inference_mode():
+            start = time.perf_counter()
+            detections = detections_from_raw(outputs[0], self.detector, image.shape[:2],
+                                             self.conf_threshold, self.nms_threshold)
+            is_ped = detections.labels == self.pedestrian_class
+            cells = detections.cells[is_ped]
+            if ready:
+                p_cross = associate(cells, intention_probs(outputs[1].float())[0]).cpu().tolist()
+            else:
+                p_cross = [math.nan] * int(cells.shape[0])
+            records = tuple(
+                PedestrianRecord(tuple(box), score, p, self._intent_label(p), tuple(cell))
+                for box, score, p, cell in zip(detections.boxes[is_ped].cpu().tolist(),
+                                               detections.scores[is_ped].cpu().tolist(),
+                                               p_cross, cells.cpu().tolist()))
+            timings['associate'] = (start, time.perf_counter())
+        return FrameResult(records, detections, ready, len(self.ring), timings)
+
+    def _intent_label(self, p_cross):
+        if math.isnan(p_cross):
+            return INTENT_UNKNOWN
+        return INTENT_CROSSING if p_cross >= self.intent_threshold else INTENT_NOT_CROSSING

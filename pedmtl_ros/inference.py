@@ -1,0 +1,74 @@
+"""Single-image inference helpers shared by the CLI and the streaming engine (no ROS)."""
+
+import cv2
+import numpy as np
+from pedmtl_ros.model.box_coding import decode_region
+from pedmtl_ros.model.postprocess import postprocess
+import torch
+
+
+def resolve_device(name):
+    """
+    Turn a device name into a usable ``torch.device``.
+
+    :param name: ``cpu``, ``cuda`` or ``cuda:N``
+    :returns: the device
+    :raises ValueError: for an unknown name, or CUDA when it is not available
+    """
+    if name != 'cpu' and not str(name).startswith('cuda'):
+        raise ValueError(f'device must be "cpu" or "cuda[:N]", got {name!r}')
+    if str(name).startswith('cuda') and not torch.cuda.is_available():
+        raise ValueError(f'device {name!r} requested but CUDA is not available')
+    return torch.device(name)
+
+
+def preprocess(image, input_size, device='cpu'):
+    """
+    Resize an RGB image to the network input, as Darknet's ``resize_image`` (bilinear).
+
+    :param image: ``[H, W, 3]`` uint8 RGB
+    :param input_size: ``(height, width)`` of the network input
+    :param device: where to put the tensor
+    :returns: ``[1, 3, height, width]`` float32 in [0, 1]
+    :raises ValueError: when the image is not ``[H, W, 3]`` uint8 with a positive size
+    """
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or min(image.shape) < 1:
+        raise ValueError(f'expected a [H, W, 3] uint8 image, got {image.dtype} {image.shape}')
+    height, width = input_size
+    if image.shape[:2] != (height, width):
+        image = cv2.resize(image, (width, height), interpolation=cv2.INTER_LINEAR)
+    tensor = torch.from_numpy(np.ascontiguousarray(image)).to(device)
+    # [H, W, 3] -> [3, H, W]
+    return tensor.permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
+
+
+def detections_from_raw(raw, detector, image_size, conf_threshold, nms_threshold):
+    """
+    Decode and suppress one frame's region output.
+
+    :param raw: ``[1, A * (5 + C), H, W]``
+    :param detector: the :class:`~pedmtl_ros.model.yolov2.YOLOv2` that produced it
+    :param image_size: ``(height, width)`` of the source image; boxes come out in its pixels
+    :param conf_threshold: minimum score
+    :param nms_threshold: NMS IoU threshold (1.0 disables suppression)
+    :returns: :class:`~pedmtl_ros.model.postprocess.Detections`
+    """
+    decoded = decode_region(raw.float(), detector.anchors, image_size)
+    return postprocess(decoded, conf_threshold, nms_threshold)[0]
+
+
+@torch.inference_mode()
+def detect(detector, image, conf_threshold=0.25, nms_threshold=0.45, device='cpu'):
+    """
+    Detect objects in one RGB image.
+
+    :param detector: a :class:`~pedmtl_ros.model.yolov2.YOLOv2` in eval mode
+    :param image: ``[H, W, 3]`` uint8 RGB
+    :param conf_threshold: minimum score
+    :param nms_threshold: NMS IoU threshold (1.0 disables suppression)
+    :param device: the detector's device
+    :returns: :class:`~pedmtl_ros.model.postprocess.Detections` with boxes ``[K, 4]`` xyxy in
+        the image's pixels
+    """
+    raw = detector(preprocess(image, detector.input_size, device))
+    return detections_from_raw(raw, detector, image.shape[:2], conf_threshold, nms_threshold)

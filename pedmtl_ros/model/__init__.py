@@ -1,0 +1,1 @@
+"""Networks: the Darknet/YOLOv2 primary network, the ConvLSTM auxiliary head, their losses."""

@@ -1,0 +1,114 @@
+"""
+The auxiliary network: a stacked ConvLSTM over the last T tapped feature maps.
+
+Each cell computes ``gates = W_x * x + W_h * h`` with the input and hidden convolutions kept
+apart, so the first layer's input projection ``W_x * x`` of a frame can be computed once and
+reused while the frame stays in the window.
+"""
+
+import torch
+from torch import nn
+
+
+class ConvLSTMCell(nn.Module):
+    """One ConvLSTM layer (Shi et al. 2015) with gates ordered input, forget, output, cell."""
+
+    def __init__(self, in_channels, hidden, kernel):
+        """
+        Create the input and hidden convolutions.
+
+        :param in_channels: input channels
+        :param hidden: hidden (and cell) channels
+        :param kernel: odd kernel size of both convolutions
+        :raises ValueError: for an even kernel
+        """
+        super().__init__()
+        if kernel % 2 == 0:
+            raise ValueError(f'ConvLSTM kernel must be odd, got {kernel}')
+        self.hidden = hidden
+        self.input_conv = nn.Conv2d(in_channels, 4 * hidden, kernel, padding=kernel // 2)
+        self.hidden_conv = nn.Conv2d(hidden, 4 * hidden, kernel, padding=kernel // 2,
+                                     bias=False)
+
+    def step(self, x_gates, state):
+        """
+        Advance one time step from a precomputed input projection.
+
+        :param x_gates: ``input_conv(x)``, ``[N, 4 * hidden, H, W]``
+        :param state: ``(h, c)``, each ``[N, hidden, H, W]``, or ``None`` for zeros
+        :returns: the new ``(h, c)``
+        """
+        if state is None:
+            zeros = x_gates.new_zeros(x_gates.shape[0], self.hidden, *x_gates.shape[2:])
+            state = (zeros, zeros)
+        h, c = state
+        gates = x_gates + self.hidden_conv(h)
+        i, f, o, g = gates.chunk(4, dim=1)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        return h, c
+
+
+class ConvLSTMHead(nn.Module):
+    """Three stacked ConvLSTM layers and a 1x1 conv to per-anchor intention logits."""
+
+    def __init__(self, in_channels, hidden=(64, 64, 64), kernel=3, num_anchors=5,
+                 num_intents=2):
+        """
+        Create the layers.
+
+        :param in_channels: channels of the tapped feature map
+        :param hidden: hidden channels of each ConvLSTM layer
+        :param kernel: odd kernel size
+        :param num_anchors: ``A`` of the detector
+        :param num_intents: ``N_I`` (2: not crossing, crossing)
+        :raises ValueError: for an empty ``hidden``
+        """
+        super().__init__()
+        if not hidden:
+            raise ValueError('ConvLSTMHead needs at least one layer')
+        channels = (in_channels,) + tuple(hidden)
+        self.cells = nn.ModuleList(ConvLSTMCell(channels[i], channels[i + 1], kernel)
+                                   for i in range(len(hidden)))
+        self.num_anchors = num_anchors
+        self.num_intents = num_intents
+        self.out = nn.Conv2d(hidden[-1], num_anchors * num_intents, 1)
+
+    def input_gates(self, features):
+        """
+        Project tapped maps through the first layer's input convolution.
+
+        :param features: ``[N, C_tap, H, W]``
+        :returns: ``[N, 4 * hidden[0], H, W]``
+        """
+        return self.cells[0].input_conv(features)
+
+    def forward_gates(self, gates):
+        """
+        Run the recurrence from first-layer input projections.
+
+        :param gates: ``[N, T, 4 * hidden[0], H, W]``, oldest frame first
+        :returns: intention logits ``[N, A, N_I, H, W]`` for the last frame
+        """
+        states = [None] * len(self.cells)
+        for t in range(gates.shape[1]):
+            states[0] = self.cells[0].step(gates[:, t], states[0])
+            x = states[0][0]
+            for index in range(1, len(self.cells)):
+                cell = self.cells[index]
+                states[index] = cell.step(cell.input_conv(x), states[index])
+                x = states[index][0]
+        logits = self.out(x)  # [N, A * N_I, H, W]
+        n, _, h, w = logits.shape
+        return logits.view(n, self.num_anchors, self.num_intents, h, w)
+
+    def forward(self, sequence):
+        """
+        Run the head on a window of tapped maps.
+
+        :param sequence: ``[N, T, C_tap, H, W]``, oldest frame first
+        :returns: intention logits ``[N, A, N_I, H, W]`` for the last frame
+        """
+        n, t = sequence.shape[:2]
+        gates = self.input_gates(sequence.flatten(0, 1))  # [N*T, 4*hid, H, W]
+        return self.forward_gates(gates.view(n, t, *gates.shape[1:]))
