@@ -68,7 +68,7 @@ def cmd_detect(args):
     resolve_device(args.device)
     image = _read_rgb(args.image)
     detector, names = _load_detector(args)
-    found = detect(detector, image, args.conf, args.nms, args.device)
+    found = detect(detector, image, args.conf, args.nms, args.device, args.max_det)
     rows = [{'box': [round(v, 2) for v in box], 'score': round(score, 4), 'class_id': label,
              'class_name': names[label]}
             for box, score, label in zip(found.boxes.tolist(), found.scores.tolist(),
@@ -139,6 +139,7 @@ def build_parser():
     detect.add_argument('--conf', type=float, default=0.25, help='minimum score (0.25)')
     detect.add_argument('--nms', type=float, default=0.45,
                         help='NMS IoU threshold; 1.0 disables suppression (0.45)')
+    detect.add_argument('--max-det', type=int, default=300, help='most detections kept (300)')
     detect.add_argument('--device', default='cpu', help='cpu or cuda (cpu)')
     detect.add_argument('--json', action='store_true', help='print a JSON array')
     detect.set_defaults(func=cmd_detect)

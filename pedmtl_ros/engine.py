@@ -130,7 +130,7 @@ class StreamingEngine:
     """Run the multitask network frame by frame."""
 
     def __init__(self, model, device='cpu', conf_threshold=0.25, nms_threshold=0.45,
-                 intent_threshold=0.5, parallel=True):
+                 intent_threshold=0.5, parallel=True, max_detections=300):
         """
         Prepare the model, the ring buffer and the two head threads.
 
@@ -140,6 +140,7 @@ class StreamingEngine:
         :param nms_threshold: NMS IoU threshold
         :param intent_threshold: ``p_cross`` at or above which intent is "crossing"
         :param parallel: run the two heads in parallel threads (``False``: one after the other)
+        :param max_detections: the most detections kept per frame
         :raises ValueError: for a bad device or threshold
         """
         if not 0.0 <= intent_threshold <= 1.0:
@@ -150,6 +151,7 @@ class StreamingEngine:
         self.conf_threshold = conf_threshold
         self.nms_threshold = nms_threshold
         self.intent_threshold = intent_threshold
+        self.max_detections = max_detections
         self.pedestrian_class = model.config.pedestrian_class
         shape = (self.detector.tap_channels,) + tuple(self.detector.grid)
         self.ring = FeatureRing(model.config.seq_len, shape, self.device)
@@ -217,7 +219,8 @@ class StreamingEngine:
         with torch.inference_mode():
             start = time.perf_counter()
             detections = detections_from_raw(outputs[0], self.detector, image.shape[:2],
-                                             self.conf_threshold, self.nms_threshold)
+                                             self.conf_threshold, self.nms_threshold,
+                                             self.max_detections)
             is_ped = detections.labels == self.pedestrian_class
             cells = detections.cells[is_ped]
             if ready:

@@ -42,7 +42,8 @@ def preprocess(image, input_size, device='cpu'):
     return tensor.permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
 
 
-def detections_from_raw(raw, detector, image_size, conf_threshold, nms_threshold):
+def detections_from_raw(raw, detector, image_size, conf_threshold, nms_threshold,
+                        max_detections=300):
     """
     Decode and suppress one frame's region output.
 
@@ -51,14 +52,16 @@ def detections_from_raw(raw, detector, image_size, conf_threshold, nms_threshold
     :param image_size: ``(height, width)`` of the source image; boxes come out in its pixels
     :param conf_threshold: minimum score
     :param nms_threshold: NMS IoU threshold (1.0 disables suppression)
+    :param max_detections: the most detections kept
     :returns: :class:`~pedmtl_ros.model.postprocess.Detections`
     """
     decoded = decode_region(raw.float(), detector.anchors, image_size)
-    return postprocess(decoded, conf_threshold, nms_threshold)[0]
+    return postprocess(decoded, conf_threshold, nms_threshold, max_detections)[0]
 
 
 @torch.inference_mode()
-def detect(detector, image, conf_threshold=0.25, nms_threshold=0.45, device='cpu'):
+def detect(detector, image, conf_threshold=0.25, nms_threshold=0.45, device='cpu',
+           max_detections=300):
     """
     Detect objects in one RGB image.
 
@@ -67,8 +70,10 @@ def detect(detector, image, conf_threshold=0.25, nms_threshold=0.45, device='cpu
     :param conf_threshold: minimum score
     :param nms_threshold: NMS IoU threshold (1.0 disables suppression)
     :param device: the detector's device
+    :param max_detections: the most detections kept
     :returns: :class:`~pedmtl_ros.model.postprocess.Detections` with boxes ``[K, 4]`` xyxy in
         the image's pixels
     """
     raw = detector(preprocess(image, detector.input_size, device))
-    return detections_from_raw(raw, detector, image.shape[:2], conf_threshold, nms_threshold)
+    return detections_from_raw(raw, detector, image.shape[:2], conf_threshold, nms_threshold,
+                               max_detections)

@@ -34,6 +34,16 @@ def _convs(net):
     return [layer for layer in net.layers if isinstance(layer, ConvLayer)]
 
 
+def count_floats(net):
+    """
+    Count the floats a full weights file for ``net`` holds (what Darknet reports).
+
+    :param net: a :class:`~pedmtl_ros.model.darknet.Darknet`
+    :returns: biases, batch-norm scales and rolling statistics, and weights of every conv
+    """
+    return sum(t.numel() for layer in _convs(net) for t in _conv_tensors(layer))
+
+
 def read_header(data, path):
     """
     Parse the header of a weights file.

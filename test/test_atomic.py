@@ -1,0 +1,21 @@
+"""Atomic file writes."""
+
+from pedmtl_ros.atomic import atomic_write_bytes
+import pytest
+
+
+def test_atomic_write_bytes_replaces_whole_file(tmp_path):
+    path = tmp_path / 'f.bin'
+    atomic_write_bytes(path, b'old')
+    atomic_write_bytes(path, b'new contents')
+    assert path.read_bytes() == b'new contents'
+    assert [p.name for p in tmp_path.iterdir()] == ['f.bin']
+
+
+def test_atomic_write_bytes_failure_keeps_old_file_and_no_temp(tmp_path):
+    path = tmp_path / 'f.bin'
+    path.write_bytes(b'old')
+    with pytest.raises(TypeError):
+        atomic_write_bytes(path, 'not bytes')
+    assert path.read_bytes() == b'old'
+    assert [p.name for p in tmp_path.iterdir()] == ['f.bin']

@@ -1,0 +1,56 @@
+"""Region box coding against Darknet's get_region_box arithmetic."""
+
+import math
+
+from pedmtl_ros.model.box_coding import box_iou, decode_region, encode_targets, split_region
+import torch
+
+ANCHORS = ((1.0, 2.0), (3.0, 1.5))
+
+
+def test_decode_region_matches_hand_computation():
+    a, c, h, w = 2, 3, 4, 5
+    raw = torch.randn(1, a * (5 + c), h, w)
+    out = decode_region(raw, ANCHORS, (100.0, 200.0))
+    k, i, j = 1, 2, 3
+    tx, ty, tw, th, to = raw[0, k * (5 + c):k * (5 + c) + 5, i, j].tolist()
+    cx = (j + 1 / (1 + math.exp(-tx))) / w * 200
+    cy = (i + 1 / (1 + math.exp(-ty))) / h * 100
+    bw = math.exp(tw) * 3.0 / w * 200
+    bh = math.exp(th) * 1.5 / h * 100
+    box = out['boxes'][0, k, i, j].tolist()
+    for got, want in zip(box, [cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2]):
+        assert abs(got - want) < 1e-3
+    assert abs(out['objectness'][0, k, i, j].item() - 1 / (1 + math.exp(-to))) < 1e-6
+    logits = raw[0, k * (5 + c) + 5:(k + 1) * (5 + c), i, j]
+    torch.testing.assert_close(out['class_probs'][0, k, i, j], torch.softmax(logits, 0))
+
+
+def test_split_region_views_anchor_major_layout():
+    raw = torch.arange(2 * 7 * 1 * 1, dtype=torch.float32).view(1, 14, 1, 1)
+    view = split_region(raw, 2)
+    assert view.shape == (1, 2, 7, 1, 1)
+    assert view[0, 1, 0, 0, 0].item() == 7.0  # anchor 1 starts at channel 7
+
+
+def test_encode_targets_inverts_decode():
+    boxes = torch.tensor([[0.10, 0.20, 0.30, 0.70], [0.55, 0.05, 0.95, 0.25]])
+    grid = (4, 5)
+    coded = encode_targets(boxes, grid, ANCHORS)
+    raw = torch.full((1, 2 * 6, 4, 5), -20.0)
+    for m in range(2):
+        k, i, j = coded['anchor'][m], coded['row'][m], coded['col'][m]
+        t = coded['txy'][m]
+        raw[0, k * 6 + 0, i, j] = torch.logit(t[0])
+        raw[0, k * 6 + 1, i, j] = torch.logit(t[1])
+        raw[0, k * 6 + 2:k * 6 + 4, i, j] = coded['twh'][m]
+        decoded = decode_region(raw, ANCHORS, (1.0, 1.0))['boxes'][0, k, i, j]
+        torch.testing.assert_close(decoded, boxes[m], atol=1e-5, rtol=0)
+    # the tall box takes the tall anchor, the wide one the wide anchor
+    assert coded['anchor'].tolist() == [0, 1]
+
+
+def test_box_iou_known_values():
+    a = torch.tensor([[0.0, 0.0, 2.0, 2.0]])
+    b = torch.tensor([[1.0, 1.0, 3.0, 3.0], [0.0, 0.0, 2.0, 2.0], [5.0, 5.0, 6.0, 6.0]])
+    torch.testing.assert_close(box_iou(a, b), torch.tensor([[1 / 7, 1.0, 0.0]]))

@@ -1,0 +1,129 @@
+"""The pedmtl command line: detect, arch, and one-line errors with exit code 2."""
+
+import json
+import os
+import subprocess
+
+from conftest import randomize_bn, REPO, TINY_CFG
+import cv2
+import numpy as np
+from pedmtl_ros.checkpoint import save_checkpoint
+from pedmtl_ros.cli import main
+from pedmtl_ros.inference import detect
+from pedmtl_ros.model.darknet_weights import save_darknet_weights
+from pedmtl_ros.model.yolov2 import YOLOv2
+import pytest
+import torch
+
+
+@pytest.fixture
+def darknet_files(tmp_path):
+    torch.manual_seed(0)
+    detector = YOLOv2(TINY_CFG)
+    randomize_bn(detector)
+    cfg = tmp_path / 'tiny.cfg'
+    cfg.write_text(TINY_CFG)
+    (tmp_path / 'tiny.names').write_text('pedestrian\ncrosswalk\nvehicle\ntraffic_light\n')
+    weights = tmp_path / 'tiny.weights'
+    save_darknet_weights(detector.net, weights)
+    image = tmp_path / 'frame.png'
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(image), rng.integers(0, 256, (90, 160, 3), dtype=np.uint8))
+    return cfg, weights, image, detector.eval()
+
+
+def _run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_detect_json_matches_library(capsys, darknet_files):
+    cfg, weights, image, detector = darknet_files
+    code, out, _ = _run(capsys, 'detect', image, '--cfg', cfg, '--weights', weights,
+                        '--conf', '0.01', '--json')
+    assert code == 0
+    rows = json.loads(out)
+    rgb = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
+    want = detect(detector, rgb, 0.01, 0.45)
+    assert len(rows) == len(want.scores) > 0
+    assert set(rows[0]) == {'box', 'score', 'class_id', 'class_name'}
+    for row, box, label in zip(rows, want.boxes.tolist(), want.labels.tolist()):
+        assert row['box'] == pytest.approx(box, abs=0.01)
+        assert row['class_name'] == ('pedestrian', 'crosswalk', 'vehicle',
+                                     'traffic_light')[label]
+
+
+def test_detect_nms_one_keeps_every_box(capsys, darknet_files):
+    cfg, weights, image, _ = darknet_files
+    _, out, _ = _run(capsys, 'detect', image, '--cfg', cfg, '--weights', weights,
+                     '--conf', '0', '--nms', '1.0', '--max-det', '1000', '--json')
+    assert len(json.loads(out)) == 5 * 8 * 12  # every anchor of every cell
+    _, out, _ = _run(capsys, 'detect', image, '--cfg', cfg, '--weights', weights,
+                     '--conf', '0', '--nms', '0.45', '--max-det', '1000', '--json')
+    assert len(json.loads(out)) < 5 * 8 * 12
+
+
+def test_detect_with_checkpoint(capsys, tmp_path, darknet_files, tiny_model):
+    _, _, image, _ = darknet_files
+    ck = tmp_path / 'ck.safetensors'
+    save_checkpoint(ck, tiny_model, fps=30.0)
+    code, out, _ = _run(capsys, 'detect', image, '--checkpoint', ck, '--conf', '0.01')
+    rgb = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
+    want = detect(tiny_model.detector, rgb, 0.01, 0.45)
+    assert code == 0
+    assert out.splitlines()[0] == f'{len(want.scores)} detections in {image} (160x90)'
+    assert len(out.splitlines()) == 1 + len(want.scores)
+
+
+def test_detect_class_count_follows_cfg(capsys, tmp_path, darknet_files):
+    _, _, image, _ = darknet_files
+    text = TINY_CFG.replace('filters=45', 'filters=35').replace('classes=4', 'classes=2')
+    cfg = tmp_path / 'two.cfg'
+    cfg.write_text(text)
+    weights = tmp_path / 'two.weights'
+    save_darknet_weights(YOLOv2(text).net, weights)
+    _, out, _ = _run(capsys, 'detect', image, '--cfg', cfg, '--weights', weights,
+                     '--conf', '0', '--json')
+    assert {r['class_name'] for r in json.loads(out)} <= {'class_0', 'class_1'}
+
+
+@pytest.mark.parametrize('problem', ['no image', 'bad image', 'truncated weights',
+                                     'bad checkpoint', 'missing checkpoint'])
+def test_detect_errors_are_one_line_exit_2(capsys, tmp_path, darknet_files, problem):
+    cfg, weights, image, _ = darknet_files
+    argv = ['detect', image, '--cfg', cfg, '--weights', weights]
+    if problem == 'no image':
+        argv[1] = tmp_path / 'absent.png'
+    elif problem == 'bad image':
+        argv[1] = tmp_path / 'junk.png'
+        argv[1].write_bytes(b'not an image')
+    elif problem == 'truncated weights':
+        weights.write_bytes(weights.read_bytes()[:1000])
+    else:
+        ck = tmp_path / 'ck.safetensors'
+        if problem == 'bad checkpoint':
+            ck.write_bytes(b'\x10\x00\x00\x00\x00\x00\x00\x00{"a": 1}')
+        argv = ['detect', image, '--checkpoint', ck]
+    code, out, err = _run(capsys, *argv)
+    assert code == 2 and out == ''
+    assert err.startswith('pedmtl: error: ') and err.count('\n') == 1
+
+
+def test_arch_prints_paper_tap(capsys):
+    code, out, _ = _run(capsys, 'arch', '--config', 'paper')
+    assert code == 0
+    assert '1024x11x20  conv 18  <- tap' in out
+    assert 'grid 11x20, A=5, C=4' in out
+
+
+def test_installed_console_script_runs(tmp_path):
+    script = REPO / 'install' / 'pedmtl_ros' / 'lib' / 'pedmtl_ros' / 'pedmtl'
+    if not script.exists():
+        pytest.skip('no colcon install (run make install)')
+    site = next((REPO / 'install' / 'pedmtl_ros' / 'lib').glob('python3*/site-packages'))
+    env = dict(os.environ, PYTHONPATH=str(site))
+    run = subprocess.run([str(script), 'arch', '--config', 'edge'], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert '256x11x20  conv 18  <- tap' in run.stdout

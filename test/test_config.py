@@ -1,0 +1,64 @@
+"""Model configuration: presets, validation, JSON round trip, config lookup."""
+
+import dataclasses
+
+from conftest import REPO, tiny_config
+from pedmtl_ros.config import config_dir, ModelConfig, preset, read_names
+from pedmtl_ros.errors import ConfigError
+import pytest
+
+
+def test_model_config_json_round_trip():
+    config = tiny_config(lstm_hidden=[4, 5, 6])
+    again = ModelConfig.from_json(config.to_json())
+    assert again == config and again.lstm_hidden == (4, 5, 6)
+
+
+def test_model_config_is_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        tiny_config().tap_layer = 3
+
+
+@pytest.mark.parametrize('change,message', [
+    ({'class_names': ('car',)}, 'pedestrian'), ({'seq_len': 0}, 'seq_len'),
+    ({'lstm_kernel': 2}, 'odd'), ({'lstm_hidden': ()}, 'lstm_hidden'),
+])
+def test_model_config_rejects_bad_values(change, message):
+    with pytest.raises(ValueError, match=message):
+        tiny_config(**change)
+
+
+def test_model_config_from_json_rejects_unknown_keys():
+    with pytest.raises(ValueError, match='unknown model config keys'):
+        ModelConfig.from_json('{"cfg_text": "", "colour": 1}')
+
+
+def test_preset_paper_and_edge():
+    paper, edge = preset('paper'), preset('edge', tap_layer=17)
+    assert 'width=640' in paper.cfg_text and 'height=360' in paper.cfg_text
+    assert paper.class_names == ('pedestrian', 'crosswalk', 'vehicle', 'traffic_light')
+    assert (paper.tap_layer, paper.seq_len, len(paper.lstm_hidden)) == (18, 15, 3)
+    assert edge.tap_layer == 17 and edge.name == 'edge'
+    with pytest.raises(ValueError, match='unknown preset'):
+        preset('huge')
+
+
+def test_config_dir_prefers_environment(tmp_path, monkeypatch):
+    assert config_dir() == REPO / 'config'
+    (tmp_path / 'pedmtl-yolov2.cfg').write_text('[net]\n')
+    monkeypatch.setenv('PEDMTL_CONFIG_DIR', str(tmp_path))
+    assert config_dir() == tmp_path
+
+
+def test_read_names_skips_blank_lines(tmp_path):
+    path = tmp_path / 'x.names'
+    path.write_text('a\n\n b \n')
+    assert read_names(path) == ('a', 'b')
+    with pytest.raises(ConfigError, match='cannot read class names'):
+        read_names(tmp_path / 'absent.names')
+
+
+def test_shipped_names_match_paper_classes():
+    names = read_names(config_dir() / 'pedmtl-yolov2.names')
+    assert names == preset('paper').class_names
+    assert read_names(config_dir() / 'pedmtl-yolov2-edge.names') == names

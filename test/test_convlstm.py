@@ -1,0 +1,46 @@
+"""The ConvLSTM intention head."""
+
+from pedmtl_ros.model.convlstm import ConvLSTMCell, ConvLSTMHead
+import pytest
+import torch
+
+
+def _head():
+    torch.manual_seed(0)
+    return ConvLSTMHead(6, hidden=(4, 5, 3), kernel=3, num_anchors=5, num_intents=2).eval()
+
+
+def test_convlstm_head_output_shape():
+    out = _head()(torch.randn(2, 7, 6, 3, 4))
+    assert out.shape == (2, 5, 2, 3, 4)
+
+
+def test_convlstm_head_forward_gates_equals_forward():
+    head = _head()
+    seq = torch.randn(2, 4, 6, 3, 4)
+    gates = head.input_gates(seq.flatten(0, 1)).view(2, 4, -1, 3, 4)
+    torch.testing.assert_close(head.forward_gates(gates), head(seq))
+
+
+def test_convlstm_head_depends_on_frame_order():
+    head = _head()
+    seq = torch.randn(1, 5, 6, 3, 4)
+    assert not torch.allclose(head(seq), head(seq.flip(1)))
+
+
+def test_convlstm_cell_matches_lstm_equations():
+    torch.manual_seed(1)
+    cell = ConvLSTMCell(2, 3, 1)
+    x = torch.randn(1, 2, 2, 2)
+    h0, c0 = torch.randn(1, 3, 2, 2), torch.randn(1, 3, 2, 2)
+    h1, c1 = cell.step(cell.input_conv(x), (h0, c0))
+    gates = cell.input_conv(x) + cell.hidden_conv(h0)
+    i, f, o, g = gates.chunk(4, 1)
+    c_want = torch.sigmoid(f) * c0 + torch.sigmoid(i) * torch.tanh(g)
+    torch.testing.assert_close(c1, c_want)
+    torch.testing.assert_close(h1, torch.sigmoid(o) * torch.tanh(c_want))
+
+
+def test_convlstm_cell_rejects_even_kernel():
+    with pytest.raises(ValueError, match='odd'):
+        ConvLSTMCell(2, 3, 2)

@@ -1,0 +1,165 @@
+"""Darknet layer semantics: reorg, maxpool and batch norm against literal ports of the C code."""
+
+from conftest import DARKNET_CFGS, randomize_bn, shared_file, TINY_CFG
+import numpy as np
+from pedmtl_ros.errors import ConfigError
+from pedmtl_ros.model.darknet import Darknet, darknet_reorg, DarknetBatchNorm, MaxPoolLayer
+from pedmtl_ros.model.darknet_cfg import parse_cfg_text, read_cfg
+from pedmtl_ros.model.darknet_weights import count_floats
+import pytest
+import torch
+
+
+def reorg_cpu(x, w, h, c, batch, stride, forward):
+    """Port ``reorg_cpu`` from Darknet's ``blas.c`` line by line."""
+    out = np.zeros_like(x)
+    out_c = c // (stride * stride)
+    for b in range(batch):
+        for k in range(c):
+            for j in range(h):
+                for i in range(w):
+                    in_index = i + w * (j + h * (k + c * b))
+                    c2 = k % out_c
+                    offset = k // out_c
+                    w2 = i * stride + offset % stride
+                    h2 = j * stride + offset // stride
+                    out_index = w2 + w * stride * (h2 + h * stride * (c2 + out_c * b))
+                    if forward:
+                        out[out_index] = x[in_index]
+                    else:
+                        out[in_index] = x[out_index]
+    return out
+
+
+def forward_maxpool(x, size, stride, pad):
+    """Port ``forward_maxpool_layer`` from Darknet's ``maxpool_layer.c`` line by line."""
+    batch, c, h, w = x.shape
+    out_h = (h + pad - size) // stride + 1
+    out_w = (w + pad - size) // stride + 1
+    offset = -(pad // 2)  # C's -l.pad/2 truncates towards zero
+    flat = x.ravel()
+    out = np.zeros((batch, c, out_h, out_w), dtype=x.dtype)
+    for b in range(batch):
+        for k in range(c):
+            for i in range(out_h):
+                for j in range(out_w):
+                    best = -np.inf
+                    for n in range(size):
+                        for m in range(size):
+                            cur_h = offset + i * stride + n
+                            cur_w = offset + j * stride + m
+                            if 0 <= cur_h < h and 0 <= cur_w < w:
+                                best = max(best, flat[cur_w + w * (cur_h + h * (k + b * c))])
+                    out[b, k, i, j] = best
+    return out
+
+
+def test_darknet_reorg_matches_c_loop():
+    x = torch.randn(2, 8, 6, 4)
+    got = darknet_reorg(x, 2)
+    # the non-reverse layer calls reorg_cpu(input, l.w, l.h, l.c, batch, stride, 0, output)
+    want = reorg_cpu(x.numpy().ravel(), 4, 6, 8, 2, 2, False)
+    assert got.shape == (2, 32, 3, 2)
+    np.testing.assert_array_equal(got.numpy().ravel(), want)
+
+
+def test_darknet_reorg_differs_from_textbook_space_to_depth():
+    x = torch.arange(2 * 4 * 4 * 4, dtype=torch.float32).view(2, 4, 4, 4)
+    textbook = torch.nn.functional.pixel_unshuffle(x, 2)
+    assert not torch.equal(darknet_reorg(x, 2), textbook)
+
+
+def test_darknet_reorg_rejects_indivisible_shape():
+    with pytest.raises(ValueError, match='does not divide'):
+        darknet_reorg(torch.zeros(1, 6, 4, 4), 2)
+
+
+@pytest.mark.parametrize('size,stride,pad,h,w', [
+    (2, 2, 1, 7, 5),   # Darknet's default padding=size-1 on odd sizes (ceil)
+    (2, 2, 0, 45, 9),  # the paper cfg: padding=0 floors 45 -> 22
+    (2, 1, 1, 5, 6),   # yolov2-tiny's stride-1 pool keeps the size
+    (3, 1, 2, 4, 5),   # a centred 3x3 window
+    (3, 2, 2, 6, 7),
+])
+def test_maxpool_matches_c_loop(size, stride, pad, h, w):
+    x = torch.randn(2, 3, h, w)
+    got = MaxPoolLayer(size, stride, pad)(x)
+    np.testing.assert_array_equal(got.numpy(), forward_maxpool(x.numpy(), size, stride, pad))
+
+
+def test_batchnorm_eval_uses_darknet_epsilon():
+    bn = DarknetBatchNorm(3)
+    randomize_bn(bn, seed=1)
+    bn.running_var.copy_(torch.tensor([1e-8, 0.25, 4.0]))
+    x = torch.randn(2, 3, 4, 5)
+    mean, var = bn.running_mean.view(1, 3, 1, 1), bn.running_var.view(1, 3, 1, 1)
+    want = (x - mean) / (var.sqrt() + 1e-6) * bn.weight.view(1, 3, 1, 1) + \
+        bn.bias.view(1, 3, 1, 1)
+    torch.testing.assert_close(bn.eval()(x), want.detach())
+
+
+def test_batchnorm_train_updates_rolling_statistics():
+    bn = DarknetBatchNorm(2).train()
+    x = torch.randn(4, 2, 3, 3) * 3 + 1
+    bn(x)
+    batch_mean = x.mean(dim=(0, 2, 3))
+    batch_var = x.var(dim=(0, 2, 3), unbiased=True)
+    torch.testing.assert_close(bn.running_mean, 0.01 * batch_mean)
+    torch.testing.assert_close(bn.running_var, 0.99 + 0.01 * batch_var)
+
+
+def test_darknet_paper_cfg_shapes():
+    from pedmtl_ros.config import config_dir
+    _, sections = read_cfg(config_dir() / 'pedmtl-yolov2.cfg')
+    net = Darknet(sections).eval()
+    assert (net.height, net.width) == (360, 640)
+    assert net.shapes[-1] == (45, 11, 20)  # A * (5 + C) = 5 * 9
+    assert net.shapes[net.conv_index(18)] == (1024, 11, 20)
+    # the passthrough starts at the 22x40 level, as 26x26 does at 416x416
+    assert (512, 22, 40) in net.shapes
+    with torch.no_grad():
+        out = net(torch.rand(1, 3, 360, 640))
+    assert out.shape == (1, 45, 11, 20)
+
+
+@pytest.mark.parametrize('name,grid,channels', [
+    ('yolov2-voc.cfg', (13, 13), 125), ('yolov2.cfg', (19, 19), 425),
+    ('yolov2-tiny-voc.cfg', (13, 13), 125), ('yolov2-tiny.cfg', (13, 13), 425),
+    ('darknet19.cfg', (1, 1), 1000), ('darknet19_448.cfg', (1, 1), 1000)])
+def test_darknet_builds_shared_cfgs(name, grid, channels):
+    _, sections = read_cfg(shared_file('data', 'darknet', name))
+    net = Darknet(sections)
+    assert net.shapes[-1] == (channels,) + grid
+
+
+def test_darknet_yolov2_voc_count_equals_darknets():
+    _, sections = read_cfg(shared_file('data', 'darknet', 'yolov2-voc.cfg'))
+    net = Darknet(sections)
+    # Darknet prints 50,676,061 for yolov2-voc.cfg: every float its weights file holds
+    assert count_floats(net) == 50_676_061
+    trainable = sum(p.numel() for p in net.parameters())
+    rolling = sum(b.numel() for b in net.buffers())
+    assert trainable + rolling == count_floats(net)
+
+
+def test_darknet_forward_runs_tiny_cfg():
+    net = Darknet(parse_cfg_text(TINY_CFG)).eval()
+    with torch.no_grad():
+        out = net(torch.rand(2, 3, 64, 96))
+    assert out.shape == (2, 45, 8, 12)
+
+
+@pytest.mark.parametrize('edit,message', [
+    (('layers=-4', 'layers=-40'), 'must name earlier layers'),
+    (('classes=4', 'classes=5'), 'region needs'),
+    (('activation=leaky', 'activation=swishy'), 'unsupported activation'),
+    (('[reorg]', '[upsample]'), 'unsupported layer type'),
+])
+def test_darknet_rejects_inconsistent_cfg(edit, message):
+    text = TINY_CFG.replace(*edit)
+    with pytest.raises(ConfigError, match=message):
+        Darknet(parse_cfg_text(text, 'bad.cfg'))
+
+
+def test_darknet_shared_dir_holds_real_cfgs():
+    assert shared_file('data', 'darknet', 'yolov2-voc.cfg').parent == DARKNET_CFGS

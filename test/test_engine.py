@@ -1,0 +1,131 @@
+"""The streaming engine: ring-buffer order, unknown intention, parallel heads."""
+
+import math
+import threading
+
+import numpy as np
+from pedmtl_ros.config import INTENT_UNKNOWN
+from pedmtl_ros.engine import FeatureRing, StreamingEngine
+import pytest
+import torch
+
+
+def test_feature_ring_returns_oldest_first_after_wrap():
+    ring = FeatureRing(3, (1, 2, 2))
+    for value in range(5):
+        ring.push(torch.full((1, 2, 2), float(value)))
+    assert ring.full and len(ring) == 3
+    assert ring.ordered()[:, 0, 0, 0].tolist() == [2.0, 3.0, 4.0]
+
+
+def test_feature_ring_partial_fill_and_reset():
+    ring = FeatureRing(4, (1, 1, 1))
+    ring.push(torch.ones(1, 1, 1))
+    ring.push(torch.full((1, 1, 1), 2.0))
+    assert not ring.full
+    assert ring.ordered().flatten().tolist() == [1.0, 2.0]
+    ring.reset()
+    assert len(ring) == 0 and ring.ordered().shape[0] == 0
+
+
+def test_feature_ring_rejects_wrong_shape():
+    with pytest.raises(ValueError, match='differs from the ring buffer'):
+        FeatureRing(2, (1, 2, 2)).push(torch.zeros(1, 3, 3))
+
+
+def _frames(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (120, 200, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def test_engine_intention_unknown_until_window_full(tiny_model):
+    with StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0) as engine:
+        results = [engine.process(f) for f in _frames(5)]
+    t = tiny_model.config.seq_len
+    assert [r.intent_ready for r in results] == [i + 1 >= t for i in range(5)]
+    assert [r.buffer_fill for r in results] == [min(i + 1, t) for i in range(5)]
+    early, late = results[0].pedestrians, results[-1].pedestrians
+    assert early and all(math.isnan(p.p_cross) and p.intent == INTENT_UNKNOWN for p in early)
+    assert late and all(0.0 <= p.p_cross <= 1.0 and p.intent in (0, 1) for p in late)
+
+
+def test_engine_matches_offline_window(tiny_model):
+    frames = _frames(6)
+    with StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0,
+                         max_detections=1000) as engine:
+        result = [engine.process(f) for f in frames][-1]
+    from pedmtl_ros.inference import preprocess
+    from pedmtl_ros.model.multitask import intention_probs
+    clip = torch.cat([preprocess(f, (64, 96)) for f in frames[-4:]]).unsqueeze(0)
+    with torch.no_grad():
+        _, intent = tiny_model(clip)
+    p = intention_probs(intent)[0]
+    for record in result.pedestrians:
+        i, j, k = record.cell
+        assert record.p_cross == pytest.approx(p[k, i, j].item(), abs=1e-5)
+    # conf 0 and no NMS: every cell and anchor is reported, pedestrians among them
+    assert len(result.detections.scores) == 5 * 8 * 12
+    assert len(result.pedestrians) == int((result.detections.labels == 0).sum()) > 0
+
+
+def test_engine_boxes_in_source_pixels(tiny_model):
+    with StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0) as engine:
+        result = engine.process(_frames(1)[0])
+    centres = (result.detections.boxes[:, :2] + result.detections.boxes[:, 2:]) / 2
+    assert centres[:, 0].min() >= 0 and centres[:, 0].max() <= 200
+    assert centres[:, 1].min() >= 0 and centres[:, 1].max() <= 120
+
+
+def test_engine_heads_run_concurrently(tiny_model):
+    engine = StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0)
+    barrier = threading.Barrier(2, timeout=10)
+    rest, intent = engine.detector.rest, engine._intent_head
+
+    def rest_waits(cache):
+        barrier.wait()  # returns only while the other head is in flight too
+        return rest(cache)
+
+    def intent_waits(window):
+        barrier.wait()
+        return intent(window)
+
+    try:
+        for frame in _frames(tiny_model.config.seq_len - 1):
+            engine.process(frame)  # fill the window: from now on both heads run every frame
+        engine.detector.rest, engine._intent_head = rest_waits, intent_waits
+        results = [engine.process(f) for f in _frames(2)]
+    finally:
+        engine.close()
+    det, aux = results[-1].timings['detector'], results[-1].timings['intent']
+    assert max(det[0], aux[0]) < min(det[1], aux[1])  # the intervals overlap
+    assert threading.current_thread().name not in ('pedmtl-head_0', 'pedmtl-head_1')
+
+
+def test_engine_serial_heads_do_not_overlap_and_agree(tiny_model):
+    frames = _frames(5)
+    with StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0) as parallel:
+        want = [parallel.process(f) for f in frames][-1]
+    serial = StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0, parallel=False)
+    got = [serial.process(f) for f in frames][-1]
+    det, aux = got.timings['detector'], got.timings['intent']
+    assert det[1] <= aux[0]
+    assert [p.p_cross for p in got.pedestrians] == pytest.approx(
+        [p.p_cross for p in want.pedestrians], abs=1e-6)
+
+
+def test_engine_reset_makes_intention_unknown(tiny_model):
+    with StreamingEngine(tiny_model) as engine:
+        for f in _frames(4):
+            engine.process(f)
+        engine.reset()
+        result = engine.process(_frames(1)[0])
+    assert not result.intent_ready and result.buffer_fill == 1
+
+
+def test_engine_rejects_bad_image_and_device(tiny_model):
+    with StreamingEngine(tiny_model) as engine:
+        with pytest.raises(ValueError, match='uint8 image'):
+            engine.process(np.zeros((10, 10), np.uint8))
+        assert engine.ring.count == 0
+    with pytest.raises(ValueError, match='device'):
+        StreamingEngine(tiny_model, device='tpu')
