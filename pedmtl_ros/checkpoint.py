@@ -18,6 +18,21 @@ import torch
 
 FORMAT = 'pedmtl_ros-checkpoint'
 VERSION = '1'
+DEMO_WEIGHTS = Path(__file__).resolve().parent / 'weights' / 'pedmtl-edge-demo.safetensors'
+
+
+def default_checkpoint():
+    """
+    Locate the shipped demo weights.
+
+    :returns: the path of the demo checkpoint inside the package
+    :raises CheckpointError: when the package ships none
+    """
+    if not DEMO_WEIGHTS.is_file():
+        raise CheckpointError(str(DEMO_WEIGHTS), 'no checkpoint given and no demo weights are '
+                                                 'shipped in this build; pass one '
+                                                 '(-p checkpoint:=FILE or --checkpoint FILE)')
+    return DEMO_WEIGHTS
 
 
 def save_checkpoint(path, model, fps, extra=None, tensors=None):

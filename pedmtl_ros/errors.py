@@ -64,3 +64,7 @@ class InputError(PedmtlError):
         """
         super().__init__(f'{path}: {problem}')
         self.path = path
+
+
+class MessageError(PedmtlError):
+    """A ROS message cannot be converted (bad encoding, size, step or payload)."""

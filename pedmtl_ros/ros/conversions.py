@@ -1,0 +1,218 @@
+"""
+Pure conversions between ROS messages and numpy arrays (no cv_bridge).
+
+``/pedestrians/intent`` is a ``sensor_msgs/PointCloud2`` used as a typed table, one point per
+pedestrian, with the fields of :data:`INTENT_DTYPE`.
+"""
+
+import struct
+
+from builtin_interfaces.msg import Time
+import cv2
+import numpy as np
+from pedmtl_ros.errors import MessageError
+from sensor_msgs.msg import Image, PointCloud2, PointField
+from std_msgs.msg import Header
+
+# encoding -> (channels, conversion to RGB or None)
+ENCODINGS = {
+    'rgb8': (3, None),
+    'bgr8': (3, cv2.COLOR_BGR2RGB),
+    'rgba8': (4, cv2.COLOR_RGBA2RGB),
+    'bgra8': (4, cv2.COLOR_BGRA2RGB),
+    'mono8': (1, cv2.COLOR_GRAY2RGB),
+}
+
+# names, types and offsets of the /pedestrians/intent table (point_step 44, little-endian)
+INTENT_DTYPE = np.dtype({
+    'names': ['x', 'y', 'z', 'u_min', 'v_min', 'u_max', 'v_max', 'score', 'p_cross', 'intent',
+              'track_id'],
+    'formats': ['<f4'] * 9 + ['u1', '<i4'],
+    'offsets': [0, 4, 8, 12, 16, 20, 24, 28, 32, 36, 40],
+    'itemsize': 44,
+})
+_DATATYPES = {'<f4': PointField.FLOAT32, 'u1': PointField.UINT8, '<i4': PointField.INT32}
+INTENT_FIELDS = tuple(
+    PointField(name=name, offset=INTENT_DTYPE.fields[name][1],
+               datatype=_DATATYPES[INTENT_DTYPE.fields[name][0].str.replace('|', '')], count=1)
+    for name in INTENT_DTYPE.names)
+
+
+def stamp_to_seconds(stamp):
+    """
+    Convert a ``builtin_interfaces/Time``.
+
+    :param stamp: the time message
+    :returns: seconds as a float
+    """
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def seconds_to_stamp(seconds):
+    """
+    Convert seconds to a ``builtin_interfaces/Time``.
+
+    :param seconds: non-negative seconds
+    :returns: the time message
+    """
+    nanos = int(round(seconds * 1e9))
+    return Time(sec=nanos // 1_000_000_000, nanosec=nanos % 1_000_000_000)
+
+
+def _check_size(height, width, max_side):
+    if height < 1 or width < 1:
+        raise MessageError(f'zero-size image {width}x{height}')
+    if height > max_side or width > max_side:
+        raise MessageError(f'image {width}x{height} exceeds the {max_side}-pixel limit '
+                           '(parameter max_image_side)')
+
+
+def image_to_rgb(msg, max_side=8192):
+    """
+    Convert a ``sensor_msgs/Image`` to RGB, honouring ``step``.
+
+    :param msg: the image message (bgr8, rgb8, bgra8, rgba8 or mono8)
+    :param max_side: the largest width or height accepted
+    :returns: ``[H, W, 3]`` uint8 RGB (a copy)
+    :raises MessageError: for an unsupported encoding, a bad size or step, or short data
+    """
+    if msg.encoding not in ENCODINGS:
+        raise MessageError(f'unsupported encoding {msg.encoding!r} (supported: '
+                           f'{", ".join(ENCODINGS)})')
+    channels, code = ENCODINGS[msg.encoding]
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    _check_size(height, width, max_side)
+    if step < width * channels:
+        raise MessageError(f'step {step} is less than width {width} x {channels} channels')
+    data = msg.data
+    if len(data) != step * height:
+        raise MessageError(f'data has {len(data)} bytes, step x height = {step * height}')
+    buffer = np.frombuffer(bytes(data) if not isinstance(data, (bytes, bytearray, memoryview))
+                           else data, dtype=np.uint8)
+    pixels = buffer.reshape(height, step)[:, :width * channels].reshape(height, width, channels)
+    if code is None:
+        return pixels.copy()
+    return cv2.cvtColor(pixels if channels > 1 else pixels[..., 0], code)
+
+
+def _encoded_size(data):
+    """
+    Read width and height from a PNG or JPEG header without decoding.
+
+    :param data: the compressed bytes
+    :returns: ``(height, width)``, or ``None`` when the header is not recognised
+    """
+    if data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) >= 24:
+        width, height = struct.unpack('>II', data[16:24])
+        return height, width
+    if data[:2] == b'\xff\xd8':
+        i = 2
+        while i + 9 <= len(data):
+            if data[i] != 0xFF:
+                return None
+            marker = data[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            length = struct.unpack('>H', data[i + 2:i + 4])[0]
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                height, width = struct.unpack('>HH', data[i + 5:i + 9])
+                return height, width
+            i += 2 + length
+    return None
+
+
+def compressed_to_rgb(msg, max_side=8192):
+    """
+    Decode a ``sensor_msgs/CompressedImage`` (JPEG or PNG) to RGB.
+
+    :param msg: the compressed image message
+    :param max_side: the largest width or height accepted, checked before decoding
+    :returns: ``[H, W, 3]`` uint8 RGB
+    :raises MessageError: for an unknown or corrupt payload, or an oversized image
+    """
+    data = bytes(msg.data)
+    size = _encoded_size(data)
+    if size is None:
+        raise MessageError(f'payload of {len(data)} bytes (format {msg.format!r}) is neither '
+                           'PNG nor JPEG')
+    _check_size(size[0], size[1], max_side)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise MessageError(f'corrupt {msg.format or "compressed"} payload ({len(data)} bytes)')
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def rgb_to_image(rgb, header):
+    """
+    Wrap an RGB array as a ``bgr8`` ``sensor_msgs/Image``.
+
+    :param rgb: ``[H, W, 3]`` uint8 RGB
+    :param header: the ``std_msgs/Header`` to carry
+    :returns: the image message
+    """
+    bgr = np.ascontiguousarray(rgb[..., ::-1])
+    return Image(header=header, height=bgr.shape[0], width=bgr.shape[1], encoding='bgr8',
+                 is_bigendian=0, step=bgr.shape[1] * 3, data=bgr.tobytes())
+
+
+def intent_table(count):
+    """
+    Allocate an ``/pedestrians/intent`` table.
+
+    :param count: the number of pedestrians
+    :returns: a structured array of :data:`INTENT_DTYPE`, positions and ``p_cross`` NaN,
+        ``intent`` 255, ``track_id`` -1
+    """
+    table = np.zeros(count, dtype=INTENT_DTYPE)
+    for name in ('x', 'y', 'z', 'p_cross'):
+        table[name] = np.nan
+    table['intent'] = 255
+    table['track_id'] = -1
+    return table
+
+
+def table_to_cloud(table, header):
+    """
+    Pack a table as a ``sensor_msgs/PointCloud2`` (one point per row).
+
+    :param table: a structured array of :data:`INTENT_DTYPE`
+    :param header: the ``std_msgs/Header`` (the source image's)
+    :returns: the cloud message
+    :raises ValueError: when the table has another dtype
+    """
+    if table.dtype != INTENT_DTYPE:
+        raise ValueError(f'table dtype {table.dtype} is not INTENT_DTYPE')
+    return PointCloud2(header=header, height=1, width=len(table), fields=list(INTENT_FIELDS),
+                       is_bigendian=False, point_step=INTENT_DTYPE.itemsize,
+                       row_step=INTENT_DTYPE.itemsize * len(table), data=table.tobytes(),
+                       is_dense=False)
+
+
+def cloud_to_table(msg):
+    """
+    Unpack an ``/pedestrians/intent`` cloud (what a planner does).
+
+    :param msg: the ``sensor_msgs/PointCloud2``
+    :returns: a structured array of :data:`INTENT_DTYPE`
+    :raises MessageError: when the fields or sizes differ from the schema
+    """
+    fields = [(f.name, f.offset, f.datatype, f.count) for f in msg.fields]
+    want = [(f.name, f.offset, f.datatype, f.count) for f in INTENT_FIELDS]
+    if fields != want or msg.point_step != INTENT_DTYPE.itemsize or msg.is_bigendian:
+        raise MessageError(f'cloud fields {fields} differ from the intent schema')
+    count = msg.width * msg.height
+    if len(msg.data) != count * msg.point_step:
+        raise MessageError(f'cloud has {len(msg.data)} bytes for {count} points')
+    return np.frombuffer(bytes(msg.data), dtype=INTENT_DTYPE).copy()
+
+
+def make_header(stamp_seconds, frame_id):
+    """
+    Build a ``std_msgs/Header``.
+
+    :param stamp_seconds: the stamp in seconds
+    :param frame_id: the frame id
+    :returns: the header
+    """
+    return Header(stamp=seconds_to_stamp(stamp_seconds), frame_id=frame_id)

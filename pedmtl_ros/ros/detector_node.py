@@ -1,0 +1,405 @@
+"""
+``detector_node``: camera images in, pedestrians with crossing intention out.
+
+The node stays thin: it declares parameters, picks QoS, and its image callback only hands the
+newest frame to a worker thread, which samples by stamp, converts, runs the streaming engine
+(:mod:`pedmtl_ros.engine`) and publishes ``/pedestrians/intent``.
+"""
+
+import math
+import sys
+import threading
+import time
+
+import cv2
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point
+import numpy as np
+from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
+from pedmtl_ros.config import INTENT_CROSSING, INTENT_UNKNOWN
+from pedmtl_ros.engine import StreamingEngine
+from pedmtl_ros.errors import MessageError, PedmtlError
+from pedmtl_ros.geometry import (ground_points, PIE_CAMERA_HEIGHT_M, PIE_CAMERA_PITCH_DEG,
+                                 PIE_INTRINSICS, PIE_SIZE, scale_intrinsics)
+from pedmtl_ros.ros import conversions
+from pedmtl_ros.sampling import FrameSampler, RESET, SKIP
+from pedmtl_ros.tracking import IoUTracker
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType)
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
+                       ReliabilityPolicy)
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from visualization_msgs.msg import Marker, MarkerArray
+
+# name -> (default, description, range or choices)
+PARAMETERS = {
+    'checkpoint': ('', 'safetensors checkpoint; empty = the shipped demo weights', None),
+    'device': ('cpu', 'torch device: cpu or cuda', ('cpu', 'cuda')),
+    'input_topic': ('/camera/image_raw', 'camera image topic (compressed adds /compressed)',
+                    None),
+    'transport': ('raw', 'raw = sensor_msgs/Image, compressed = sensor_msgs/CompressedImage',
+                  ('raw', 'compressed')),
+    'camera_info_topic': ('/camera/camera_info', 'sensor_msgs/CameraInfo for intrinsics; '
+                                                 'empty = use the fx/fy/cx/cy parameters', None),
+    'reliability': ('best_effort', 'input QoS reliability (depth 1)',
+                    ('best_effort', 'reliable')),
+    'conf_threshold': (0.25, 'minimum detection score', (0.0, 1.0)),
+    'nms_threshold': (0.45, 'NMS IoU threshold (1.0 disables suppression)', (0.0, 1.0)),
+    'intent_threshold': (0.5, 'p_cross at or above which intent is crossing', (0.0, 1.0)),
+    'camera_height': (PIE_CAMERA_HEIGHT_M, 'camera height above the ground in metres',
+                      (0.1, 10.0)),
+    'camera_pitch': (PIE_CAMERA_PITCH_DEG, 'camera pitch in degrees, negative = down (PIE)',
+                     (-45.0, 45.0)),
+    'fx': (PIE_INTRINSICS[0], 'focal length x in pixels at 1920x1080 (without CameraInfo)',
+           (1.0, 1e5)),
+    'fy': (PIE_INTRINSICS[1], 'focal length y in pixels at 1920x1080', (1.0, 1e5)),
+    'cx': (PIE_INTRINSICS[2], 'principal point x in pixels at 1920x1080', (0.0, 1e5)),
+    'cy': (PIE_INTRINSICS[3], 'principal point y in pixels at 1920x1080', (0.0, 1e5)),
+    'processing_rate': (0.0, 'frames per second sampled by stamp; 0 = the training rate '
+                             'of the checkpoint (other rates change what the window means)',
+                        (0.0, 240.0)),
+    'max_image_side': (8192, 'largest accepted image width or height', (1, 65536)),
+    'warn_throttle_s': (5.0, 'seconds between repeated warnings of one kind', (0.0, 3600.0)),
+    'stale_after_s': (1.0, 'seconds without input before diagnostics report stale input',
+                      (0.01, 3600.0)),
+}
+
+
+def _descriptor(name, default, description, limits):
+    descriptor = ParameterDescriptor(name=name, description=description)
+    if isinstance(limits, tuple) and isinstance(limits[0], str):
+        descriptor.additional_constraints = 'one of: ' + ', '.join(limits)
+    elif isinstance(default, float) and limits:
+        descriptor.floating_point_range = [FloatingPointRange(from_value=float(limits[0]),
+                                                              to_value=float(limits[1]))]
+    elif isinstance(default, int) and limits:
+        descriptor.integer_range = [IntegerRange(from_value=limits[0], to_value=limits[1],
+                                                 step=1)]
+    descriptor.type = {str: ParameterType.PARAMETER_STRING,
+                       float: ParameterType.PARAMETER_DOUBLE,
+                       int: ParameterType.PARAMETER_INTEGER}[type(default)]
+    return descriptor
+
+
+class LatestSlot:
+    """Hold only the newest message; count the ones replaced before the worker took them."""
+
+    def __init__(self):
+        """Create an empty slot."""
+        self._cond = threading.Condition()
+        self._item = None
+        self.dropped = 0
+        self.received = 0
+
+    def put(self, item):
+        """
+        Store an item, dropping an untaken one.
+
+        :param item: the message
+        """
+        with self._cond:
+            if self._item is not None:
+                self.dropped += 1
+            self._item = item
+            self.received += 1
+            self._cond.notify()
+
+    def take(self, timeout):
+        """
+        Wait for and remove the newest item.
+
+        :param timeout: seconds to wait
+        :returns: the item, or ``None`` on time-out
+        """
+        with self._cond:
+            if self._item is None:
+                self._cond.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+
+class DetectorNode(Node):
+    """Subscribe to a camera, publish pedestrians with crossing intention."""
+
+    def __init__(self):
+        """
+        Declare parameters, load the checkpoint, create the engine, QoS and topics.
+
+        :raises PedmtlError: when the checkpoint is missing or incompatible
+        """
+        super().__init__('detector_node')
+        for name, (default, description, limits) in PARAMETERS.items():
+            self.declare_parameter(name, default, _descriptor(name, default, description, limits))
+        p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self.params = p
+        loaded = load_checkpoint(p['checkpoint'] or default_checkpoint(), 'cpu')
+        self.fps = p['processing_rate'] or loaded['fps']
+        if p['processing_rate'] and abs(p['processing_rate'] - loaded['fps']) > 1e-6:
+            self.get_logger().warning(
+                f'processing_rate {p["processing_rate"]} differs from the checkpoint\'s '
+                f'training rate {loaded["fps"]}: the intention window changes meaning')
+        self.engine = StreamingEngine(loaded['model'], p['device'], p['conf_threshold'],
+                                      p['nms_threshold'], p['intent_threshold'])
+        self.sampler = FrameSampler(self.fps)
+        self.tracker = IoUTracker()
+        self.camera_info = None
+        self.slot = LatestSlot()
+        self.stats = {'processed': 0, 'skipped': 0, 'bad': 0, 'resets': 0,
+                      'processing_ms': math.nan, 'latency_ms': math.nan, 'last_input': None}
+        self._warned = {}
+        input_qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=1,
+            reliability=(ReliabilityPolicy.RELIABLE if p['reliability'] == 'reliable'
+                         else ReliabilityPolicy.BEST_EFFORT),
+            durability=DurabilityPolicy.VOLATILE)
+        if p['transport'] == 'compressed':
+            self.create_subscription(CompressedImage, p['input_topic'] + '/compressed',
+                                     self.on_image, input_qos)
+        else:
+            self.create_subscription(Image, p['input_topic'], self.on_image, input_qos)
+        if p['camera_info_topic']:
+            self.create_subscription(CameraInfo, p['camera_info_topic'], self.on_camera_info,
+                                     qos_profile_sensor_data)
+        self.intent_pub = self.create_publisher(PointCloud2, '/pedestrians/intent', 10)
+        self.image_pub = self.create_publisher(Image, '/pedestrians/image_annotated', 1)
+        self.marker_pub = self.create_publisher(MarkerArray, '/pedestrians/markers', 1)
+        self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_timer(1.0, self.publish_diagnostics)
+        self._running = True
+        self._worker = threading.Thread(target=self._work, name='pedmtl-worker', daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f'{loaded["config"].name} model, window {loaded["config"].seq_len} frames at '
+            f'{self.fps:g} fps, input {p["input_topic"]} ({p["transport"]}, '
+            f'{p["reliability"]}), output /pedestrians/intent')
+
+    # --- callbacks: never block -------------------------------------------------------------
+    def on_image(self, msg):
+        """
+        Hand the newest frame to the worker.
+
+        :param msg: ``sensor_msgs/Image`` or ``sensor_msgs/CompressedImage``
+        """
+        self.stats['last_input'] = time.monotonic()
+        self.slot.put(msg)
+
+    def on_camera_info(self, msg):
+        """
+        Keep the latest intrinsics.
+
+        :param msg: ``sensor_msgs/CameraInfo``
+        """
+        if msg.k[0] > 0 and msg.k[4] > 0 and msg.width > 0 and msg.height > 0:
+            self.camera_info = ((msg.k[0], msg.k[4], msg.k[2], msg.k[5]),
+                                (msg.height, msg.width))
+
+    # --- the worker ---------------------------------------------------------------------------
+    def warn(self, kind, message):
+        """
+        Log a warning at most once per ``warn_throttle_s`` for each kind.
+
+        :param kind: the warning's kind
+        :param message: the text
+        """
+        now = time.monotonic()
+        if now - self._warned.get(kind, -math.inf) >= self.params['warn_throttle_s']:
+            self._warned[kind] = now
+            self.get_logger().warning(message)
+
+    def _work(self):
+        while self._running:
+            msg = self.slot.take(timeout=0.1)
+            if msg is None:
+                continue
+            try:
+                self.process_frame(msg)
+            except Exception as exc:  # a frame must never take the node down
+                self.stats['bad'] += 1
+                self.warn('frame', f'frame skipped: {exc.__class__.__name__}: {exc}')
+
+    def process_frame(self, msg):
+        """
+        Process one frame: sample, convert, infer, publish.
+
+        :param msg: the image message
+        """
+        try:
+            if isinstance(msg, CompressedImage):
+                rgb = conversions.compressed_to_rgb(msg, self.params['max_image_side'])
+            else:
+                rgb = conversions.image_to_rgb(msg, self.params['max_image_side'])
+        except MessageError as exc:
+            self.stats['bad'] += 1
+            self.warn('input', f'bad image skipped: {exc}')
+            return
+        stamp = conversions.stamp_to_seconds(msg.header.stamp)
+        decision, reason = self.sampler.decide(stamp, rgb.shape[:2])
+        if decision == SKIP:
+            self.stats['skipped'] += 1
+            return
+        if decision == RESET:
+            self.engine.reset()
+            self.stats['resets'] += 1
+            if reason != 'first frame':
+                self.tracker.reset()
+                self.get_logger().info(f'window reset: {reason}; intention unknown for the '
+                                       f'next {self.engine.ring.capacity} frames')
+        start = time.perf_counter()
+        result = self.engine.process(rgb)
+        table = self.build_table(result, rgb.shape[:2])
+        self.intent_pub.publish(conversions.table_to_cloud(table, msg.header))
+        self.stats['processing_ms'] = (time.perf_counter() - start) * 1e3
+        now = self.get_clock().now().nanoseconds * 1e-9
+        self.stats['latency_ms'] = (now - stamp) * 1e3
+        self.stats['processed'] += 1
+        self.stats['buffer_fill'] = result.buffer_fill
+        if self.image_pub.get_subscription_count():
+            self.image_pub.publish(conversions.rgb_to_image(annotate(rgb, table), msg.header))
+        if self.marker_pub.get_subscription_count():
+            self.marker_pub.publish(markers(table, msg.header))
+
+    def build_table(self, result, size):
+        """
+        Fill the ``/pedestrians/intent`` table of one frame.
+
+        :param result: the engine's :class:`~pedmtl_ros.engine.FrameResult`
+        :param size: ``(height, width)`` of the source image
+        :returns: a structured array of :data:`~pedmtl_ros.ros.conversions.INTENT_DTYPE`
+        """
+        peds = result.pedestrians
+        table = conversions.intent_table(len(peds))
+        if not peds:
+            self.tracker.update(np.zeros((0, 4)))
+            return table
+        boxes = np.array([p.box for p in peds], dtype=np.float64)
+        table['u_min'], table['v_min'] = boxes[:, 0], boxes[:, 1]
+        table['u_max'], table['v_max'] = boxes[:, 2], boxes[:, 3]
+        table['score'] = [p.score for p in peds]
+        table['p_cross'] = [p.p_cross for p in peds]
+        table['intent'] = [p.intent for p in peds]
+        table['track_id'] = self.tracker.update(boxes)
+        if self.camera_info is not None:
+            intrinsics = scale_intrinsics(*self.camera_info, size)
+        else:
+            p = self.params
+            intrinsics = scale_intrinsics((p['fx'], p['fy'], p['cx'], p['cy']), PIE_SIZE, size)
+        xyz = ground_points((boxes[:, 0] + boxes[:, 2]) / 2, boxes[:, 3], intrinsics,
+                            self.params['camera_height'], self.params['camera_pitch'])
+        table['x'], table['y'], table['z'] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        return table
+
+    def publish_diagnostics(self):
+        """Publish processing time, latency, drops and buffer fill on ``/diagnostics``."""
+        s = self.stats
+        last = s['last_input']
+        stale = last is None or time.monotonic() - last > self.params['stale_after_s']
+        status = DiagnosticStatus(name='pedmtl_ros: detector_node', hardware_id='camera')
+        status.level = DiagnosticStatus.WARN if stale else DiagnosticStatus.OK
+        status.message = 'stale input' if stale else 'ok'
+        values = {'processing_ms': f'{s["processing_ms"]:.2f}',
+                  'pipeline_latency_ms': f'{s["latency_ms"]:.2f}',
+                  'received': str(self.slot.received), 'dropped': str(self.slot.dropped),
+                  'processed': str(s['processed']), 'skipped_by_rate': str(s['skipped']),
+                  'bad_input': str(s['bad']), 'window_resets': str(s['resets']),
+                  'buffer_fill': f'{len(self.engine.ring)}/{self.engine.ring.capacity}'}
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(array)
+
+    def close(self):
+        """Stop the worker and the engine."""
+        self._running = False
+        self._worker.join(timeout=5.0)
+        self.engine.close()
+
+
+def annotate(rgb, table):
+    """
+    Draw boxes coloured by intention with ``cross 0.87`` labels.
+
+    :param rgb: ``[H, W, 3]`` uint8 RGB
+    :param table: the frame's intent table
+    :returns: a new ``[H, W, 3]`` uint8 RGB image
+    """
+    out = np.ascontiguousarray(rgb.copy())
+    colours = {INTENT_CROSSING: (230, 40, 40), 0: (40, 200, 40), INTENT_UNKNOWN: (200, 200, 40)}
+    for row in table:
+        colour = colours.get(int(row['intent']), (200, 200, 200))
+        p1 = (int(row['u_min']), int(row['v_min']))
+        cv2.rectangle(out, p1, (int(row['u_max']), int(row['v_max'])), colour, 2)
+        label = ('? ' if math.isnan(row['p_cross']) else
+                 f'{"cross" if row["intent"] == INTENT_CROSSING else "stay"} '
+                 f'{row["p_cross"]:.2f}') + f' #{int(row["track_id"])}'
+        cv2.putText(out, label, (p1[0], max(p1[1] - 4, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    colour, 1, cv2.LINE_AA)
+    return out
+
+
+def markers(table, header):
+    """
+    Build RViz markers: a cylinder per pedestrian with a known position, and its label.
+
+    :param table: the frame's intent table
+    :param header: the source image's header
+    :returns: a ``visualization_msgs/MarkerArray`` (starting with a DELETEALL)
+    """
+    array = MarkerArray(markers=[Marker(header=header, action=Marker.DELETEALL)])
+    for index, row in enumerate(table):
+        if not np.isfinite([row['x'], row['y'], row['z']]).all():
+            continue
+        crossing = int(row['intent']) == INTENT_CROSSING
+        body = Marker(header=header, ns='pedestrians', id=2 * index, type=Marker.CYLINDER,
+                      action=Marker.ADD)
+        body.pose.position = Point(x=float(row['x']), y=float(row['y']) - 0.85,
+                                   z=float(row['z']))
+        body.pose.orientation.x = 0.7071068
+        body.pose.orientation.w = 0.7071068  # the cylinder's axis along optical -y (up)
+        body.scale.x = body.scale.y = 0.5
+        body.scale.z = 1.7
+        body.color.r, body.color.g, body.color.b, body.color.a = \
+            ((0.9, 0.15, 0.15, 0.8) if crossing else (0.15, 0.8, 0.15, 0.8))
+        text = Marker(header=header, ns='pedestrian_labels', id=2 * index + 1,
+                      type=Marker.TEXT_VIEW_FACING, action=Marker.ADD)
+        text.pose.position = Point(x=float(row['x']), y=float(row['y']) - 2.0,
+                                   z=float(row['z']))
+        text.scale.z = 0.4
+        text.color.r = text.color.g = text.color.b = text.color.a = 1.0
+        text.text = (f'#{int(row["track_id"])} ' +
+                     ('?' if math.isnan(row['p_cross']) else f'cross {row["p_cross"]:.2f}'))
+        array.markers += [body, text]
+    return array
+
+
+def main(args=None):
+    """
+    Run the node until SIGINT or SIGTERM; exit 0 then, 2 on a startup error.
+
+    :param args: ROS arguments (default: ``sys.argv``)
+    :returns: the exit code
+    """
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = DetectorNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (PedmtlError, ValueError) as exc:
+        print(f'detector_node: error: {exc}', file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())

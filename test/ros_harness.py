@@ -1,0 +1,137 @@
+"""Run the installed detector_node as a subprocess and talk to it over DDS (test helper)."""
+
+import os
+from pathlib import Path
+import subprocess
+import time
+
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image, PointCloud2
+
+REPO = Path(__file__).resolve().parents[1]
+INSTALL = REPO / 'install' / 'pedmtl_ros'
+NODE = INSTALL / 'lib' / 'pedmtl_ros' / 'detector_node'
+
+
+def ros_env(domain_id):
+    """
+    Build the environment of the installed package.
+
+    :param domain_id: the ROS domain, so that parallel runs do not meet
+    :returns: a dict for ``subprocess``
+    """
+    site = next((INSTALL / 'lib').glob('python3*/site-packages'))
+    env = dict(os.environ)
+    env['PYTHONPATH'] = os.pathsep.join([str(site), env.get('PYTHONPATH', '')])
+    env['AMENT_PREFIX_PATH'] = os.pathsep.join([str(INSTALL), str(REPO / '.venv')])
+    env['ROS_DOMAIN_ID'] = str(domain_id)
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+def start_node(domain_id, params, log_path):
+    """
+    Start ``detector_node`` with parameters.
+
+    :param domain_id: the ROS domain
+    :param params: ``{name: value}`` passed as ``-p name:=value``
+    :param log_path: where stdout and stderr go
+    :returns: the ``subprocess.Popen``
+    """
+    argv = [str(NODE), '--ros-args']
+    for name, value in params.items():
+        argv += ['-p', f'{name}:={value}']
+    log = open(log_path, 'w')
+    return subprocess.Popen(argv, env=ros_env(domain_id), stdout=log, stderr=subprocess.STDOUT)
+
+
+class Harness:
+    """An rclpy node in the test process: publishes images, collects intent clouds."""
+
+    def __init__(self, domain_id, image_topic='/camera/image_raw', image_type=Image):
+        """
+        Create the node, publisher and subscriber.
+
+        :param domain_id: the ROS domain of the node under test
+        :param image_topic: where to publish images
+        :param image_type: ``Image`` or ``CompressedImage``
+        """
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node('pedmtl_test_harness', context=self.context)
+        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+        self.image_pub = self.node.create_publisher(image_type, image_topic, qos)
+        self.clouds = []
+        self.cloud_sub = self.node.create_subscription(PointCloud2, '/pedestrians/intent',
+                                                       self.clouds.append, 50)
+
+    def spin(self, seconds):
+        """
+        Process callbacks for a while.
+
+        :param seconds: how long
+        """
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def wait_for(self, predicate, timeout):
+        """
+        Spin until ``predicate()`` holds.
+
+        :param predicate: a callable
+        :param timeout: seconds
+        :returns: whether it held in time
+        """
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if predicate():
+                return True
+            self.executor.spin_once(timeout_sec=0.05)
+        return predicate()
+
+    def wait_connected(self, process, timeout=60):
+        """
+        Wait until the node under test subscribes to our images and publishes intent.
+
+        :param process: the node's ``Popen``, to notice an early exit
+        :param timeout: seconds
+        :returns: whether both ends matched
+        """
+        def ready():
+            assert process.poll() is None, 'detector_node exited early'
+            return (self.image_pub.get_subscription_count() > 0 and
+                    self.cloud_sub.get_publisher_count() > 0)
+        return self.wait_for(ready, timeout)
+
+    def prime(self, make_image, timeout=30):
+        """
+        Send frames stamped 1.0, 1.1, ... until a cloud comes back, then forget the clouds.
+
+        Discovery matches the two ends of a topic one at a time: our reader can know the
+        node's writer before the writer knows our reader, and a volatile writer drops what it
+        publishes meanwhile. After a cloud has arrived, both ends of both topics are matched.
+        Tests then start at a later stamp, which the node takes as a new window.
+
+        :param make_image: a callable ``stamp -> Image``
+        :param timeout: seconds
+        :returns: whether a cloud arrived
+        """
+        stamp = 1.0
+        end = time.monotonic() + timeout
+        while not self.clouds and time.monotonic() < end:
+            self.image_pub.publish(make_image(stamp))
+            stamp += 0.1
+            self.spin(0.1)
+        primed = bool(self.clouds)
+        self.clouds.clear()
+        return primed
+
+    def close(self):
+        """Destroy the node and its context."""
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)

@@ -1,0 +1,124 @@
+"""Image and intent-table conversions (pure functions on message objects)."""
+
+import cv2
+import numpy as np
+from pedmtl_ros.errors import MessageError
+from pedmtl_ros.ros.conversions import (cloud_to_table, compressed_to_rgb, image_to_rgb,
+                                        INTENT_DTYPE, intent_table, make_header, rgb_to_image,
+                                        seconds_to_stamp, stamp_to_seconds, table_to_cloud)
+import pytest
+from sensor_msgs.msg import CompressedImage, Image
+
+
+def _rgb(h=5, w=7):
+    return np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def _image(pixels, encoding, pad=0):
+    h, w = pixels.shape[:2]
+    channels = 1 if pixels.ndim == 2 else pixels.shape[2]
+    rows = np.zeros((h, w * channels + pad), np.uint8)
+    rows[:, :w * channels] = pixels.reshape(h, -1)
+    return Image(height=h, width=w, encoding=encoding, step=w * channels + pad,
+                 data=rows.tobytes())
+
+
+@pytest.mark.parametrize('encoding', ['rgb8', 'bgr8', 'rgba8', 'bgra8'])
+@pytest.mark.parametrize('pad', [0, 3])
+def test_image_to_rgb_colour_encodings_honour_step(encoding, pad):
+    rgb = _rgb()
+    alpha = np.full(rgb.shape[:2] + (1,), 200, np.uint8)
+    pixels = {'rgb8': rgb, 'bgr8': rgb[..., ::-1], 'rgba8': np.concatenate([rgb, alpha], 2),
+              'bgra8': np.concatenate([rgb[..., ::-1], alpha], 2)}[encoding]
+    np.testing.assert_array_equal(image_to_rgb(_image(pixels, encoding, pad)), rgb)
+
+
+def test_image_to_rgb_mono8():
+    grey = _rgb()[..., 0]
+    out = image_to_rgb(_image(grey, 'mono8', pad=1))
+    assert out.shape == (5, 7, 3)
+    np.testing.assert_array_equal(out[..., 2], grey)
+
+
+@pytest.mark.parametrize('change,message', [
+    ({'encoding': '16UC1'}, 'unsupported encoding'),
+    ({'step': 10}, 'step 10 is less than width 7'),
+    ({'height': 6}, 'data has 105 bytes, step x height = 126'),
+    ({'height': 0, 'width': 0}, 'zero-size image'),
+    ({'width': 9000, 'step': 27000}, 'exceeds the 8192-pixel limit'),
+])
+def test_image_to_rgb_rejects_bad_messages(change, message):
+    msg = _image(_rgb(), 'rgb8')
+    for key, value in change.items():
+        setattr(msg, key, value)
+    with pytest.raises(MessageError, match=message) as info:
+        image_to_rgb(msg)
+    assert '\n' not in str(info.value)
+
+
+@pytest.mark.parametrize('ext', ['.png', '.jpg'])
+def test_compressed_to_rgb_decodes_png_and_jpeg(ext):
+    rgb = np.zeros((16, 24, 3), np.uint8)
+    rgb[:, :12] = (255, 0, 0)
+    ok, data = cv2.imencode(ext, rgb[..., ::-1])
+    out = compressed_to_rgb(CompressedImage(format=ext[1:], data=data.tobytes()))
+    assert out.shape == (16, 24, 3)
+    assert abs(int(out[8, 4, 0]) - 255) < 8 and int(out[8, 20, 0]) < 8
+
+
+def test_compressed_to_rgb_rejects_corrupt_and_huge():
+    ok, data = cv2.imencode('.jpg', _rgb(32, 32))
+    with pytest.raises(MessageError, match='neither PNG nor JPEG'):
+        compressed_to_rgb(CompressedImage(format='jpeg', data=b'hello world'))
+    jpeg = data.tobytes()
+    sof = jpeg.index(b'\xff\xc0')
+    header_only = jpeg[:sof + 2 + int.from_bytes(jpeg[sof + 2:sof + 4], 'big')]
+    with pytest.raises(MessageError, match='corrupt jpeg payload'):
+        compressed_to_rgb(CompressedImage(format='jpeg', data=header_only))
+    png = bytearray(cv2.imencode('.png', _rgb(4, 4))[1].tobytes())
+    png[16:24] = (100000).to_bytes(4, 'big') + (100000).to_bytes(4, 'big')  # a lying header
+    with pytest.raises(MessageError, match='exceeds the 8192-pixel limit'):
+        compressed_to_rgb(CompressedImage(format='png', data=bytes(png)))
+
+
+def test_rgb_to_image_round_trip():
+    rgb = _rgb()
+    msg = rgb_to_image(rgb, make_header(1.5, 'cam'))
+    assert msg.encoding == 'bgr8' and msg.header.frame_id == 'cam'
+    np.testing.assert_array_equal(image_to_rgb(msg), rgb)
+
+
+def test_intent_table_cloud_round_trip():
+    table = intent_table(3)
+    table['u_min'] = [1, 2, 3]
+    table['p_cross'][1] = 0.75
+    table['intent'][1] = 1
+    table['track_id'] = [7, 8, 9]
+    cloud = table_to_cloud(table, make_header(2.0, 'cam'))
+    assert (cloud.point_step, cloud.width, cloud.height) == (44, 3, 1)
+    back = cloud_to_table(cloud)
+    for name in INTENT_DTYPE.names:
+        np.testing.assert_array_equal(back[name], table[name])
+    assert np.isnan(back['x']).all() and back['intent'].tolist() == [255, 1, 255]
+    # a planner with only numpy reads the same table
+    raw = np.frombuffer(bytes(cloud.data), dtype=INTENT_DTYPE)
+    assert raw['track_id'].tolist() == [7, 8, 9]
+
+
+def test_intent_table_empty_cloud():
+    cloud = table_to_cloud(intent_table(0), make_header(0.0, 'cam'))
+    assert cloud.width == 0 and len(cloud.data) == 0
+    assert len(cloud_to_table(cloud)) == 0
+
+
+def test_cloud_to_table_rejects_other_schema():
+    cloud = table_to_cloud(intent_table(1), make_header(0.0, 'cam'))
+    cloud.fields = cloud.fields[:-1]
+    with pytest.raises(MessageError, match='differ from the intent schema'):
+        cloud_to_table(cloud)
+
+
+def test_stamp_conversions_round_trip():
+    stamp = seconds_to_stamp(12.345678901)
+    assert (stamp.sec, stamp.nanosec) == (12, 345678901)
+    assert stamp_to_seconds(stamp) == pytest.approx(12.345678901)

@@ -1,0 +1,226 @@
+"""Integration: the installed detector_node as a subprocess, driven over DDS."""
+
+import math
+import os
+import signal
+
+import numpy as np
+from pedmtl_ros.checkpoint import save_checkpoint
+from pedmtl_ros.ros.conversions import (cloud_to_table, INTENT_FIELDS, make_header, rgb_to_image,
+                                        stamp_to_seconds)
+from pedmtl_ros.ros.detector_node import PARAMETERS
+import pytest
+from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
+from ros_harness import Harness, NODE, start_node
+from sensor_msgs.msg import Image
+import torch
+
+pytestmark = pytest.mark.skipif(not NODE.exists(), reason='no colcon install (make install)')
+SEQ = 4  # the tiny checkpoint's window
+FPS = 10.0
+
+
+@pytest.fixture(scope='module')
+def checkpoint(tmp_path_factory):
+    from conftest import tiny_config
+    from pedmtl_ros.model.multitask import MultitaskNet
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp('ck') / 'tiny.safetensors'
+    save_checkpoint(path, MultitaskNet(tiny_config()), fps=FPS)
+    return path
+
+
+_domain = [40 + os.getpid() % 50]
+
+
+@pytest.fixture
+def run(tmp_path, checkpoint):
+    """Start a node with parameters and a harness on a fresh domain; stop both afterwards."""
+    started = []
+
+    def launch(**params):
+        _domain[0] += 1
+        values = {'checkpoint': checkpoint, 'reliability': 'reliable', 'conf_threshold': 0.1,
+                  'warn_throttle_s': 0.0}
+        values.update(params)
+        log = tmp_path / f'node{len(started)}.log'
+        process = start_node(_domain[0], values, log)
+        harness = Harness(_domain[0])
+        started.append((process, harness))
+        assert harness.wait_connected(process), log.read_text()
+        assert harness.prime(lambda t: rgb_to_image(_image(0), make_header(t, 'camera'))), \
+            log.read_text()
+        return process, harness, log
+
+    yield launch
+    for process, harness in started:
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            process.wait(timeout=20)
+        harness.close()
+
+
+def _image(seed, size=(120, 200)):
+    return np.random.default_rng(seed).integers(0, 256, size + (3,), dtype=np.uint8)
+
+
+def _send(harness, stamps, bad=None, pause=0.08):
+    """Publish one frame per stamp; ``bad`` maps an index to a broken message to send first."""
+    for index, stamp in enumerate(stamps):
+        if bad and index in bad:
+            harness.image_pub.publish(bad[index])
+            harness.spin(pause)
+        harness.image_pub.publish(rgb_to_image(_image(index), make_header(stamp, 'camera')))
+        harness.spin(pause)
+
+
+def _broken():
+    good = rgb_to_image(_image(99), make_header(0.0, 'camera'))
+    wrong_encoding = Image(header=good.header, height=good.height, width=good.width,
+                           encoding='yuv422', step=good.step, data=good.data)
+    bad_step = Image(header=good.header, height=good.height, width=good.width,
+                     encoding='bgr8', step=good.width, data=good.data)
+    truncated = Image(header=good.header, height=good.height, width=good.width,
+                      encoding='bgr8', step=good.step, data=bytes(good.data)[:100])
+    empty = Image(header=good.header, height=0, width=0, encoding='bgr8', step=0, data=b'')
+    return [wrong_encoding, bad_step, truncated, empty]
+
+
+def test_detector_node_stamps_fields_unknown_then_known(run):
+    _, harness, log = run()
+    stamps = [100.0 + i / FPS for i in range(10)]
+    _send(harness, stamps)
+    assert harness.wait_for(lambda: len(harness.clouds) == len(stamps), 20), log.read_text()
+    out = [stamp_to_seconds(c.header.stamp) for c in harness.clouds]
+    assert out == stamps  # one cloud per processed frame, stamped as its image
+    assert all(c.header.frame_id == 'camera' for c in harness.clouds)
+    cloud = harness.clouds[-1]
+    assert [(f.name, f.datatype) for f in cloud.fields] == \
+        [(f.name, f.datatype) for f in INTENT_FIELDS]
+    first = cloud_to_table(harness.clouds[0])
+    last = cloud_to_table(cloud)
+    assert len(first) and (first['intent'] == 255).all() and np.isnan(first['p_cross']).all()
+    for cloud_index, c in enumerate(harness.clouds):
+        table = cloud_to_table(c)
+        assert len(table) > 0
+        if cloud_index < SEQ - 1:
+            assert (table['intent'] == 255).all()
+        else:
+            assert ((table['intent'] == 0) | (table['intent'] == 1)).all()
+            assert ((table['p_cross'] >= 0) & (table['p_cross'] <= 1)).all()
+    assert (last['u_max'] > last['u_min']).all() and (last['track_id'] > 0).all()
+
+
+def test_detector_node_survives_bad_input(run):
+    process, harness, log = run()
+    stamps = [200.0 + i / FPS for i in range(8)]
+    _send(harness, stamps, bad=dict(zip([1, 2, 3, 4], _broken())))
+    assert harness.wait_for(lambda: len(harness.clouds) >= len(stamps) - 1, 20), log.read_text()
+    assert process.poll() is None
+    assert {stamp_to_seconds(c.header.stamp) for c in harness.clouds} <= set(stamps)
+    text = log.read_text()
+    for problem in ('unsupported encoding', 'step 200 is less than', 'data has 100 bytes',
+                    'zero-size image'):
+        assert problem in text, text
+
+
+def test_detector_node_resets_window_on_bag_loop(run):
+    _, harness, log = run()
+    stamps = [300.0 + i / FPS for i in range(6)]
+    _send(harness, stamps + stamps[:3])  # the loop: stamps go back
+    assert harness.wait_for(lambda: len(harness.clouds) >= 8, 20), log.read_text()
+    tables = [cloud_to_table(c) for c in harness.clouds]
+    times = [stamp_to_seconds(c.header.stamp) for c in harness.clouds]
+    back = next(i for i in range(1, len(times)) if times[i] < times[i - 1])
+    assert (tables[back - 1]['intent'] != 255).all()
+    assert all((t['intent'] == 255).all() for t in tables[back:])  # fewer than SEQ since
+    assert 'window reset: stamp went back' in log.read_text()
+
+
+def test_detector_node_publishes_empty_frames(run):
+    _, harness, log = run(conf_threshold=1.0)
+    stamps = [400.0 + i / FPS for i in range(4)]
+    _send(harness, stamps)
+    assert harness.wait_for(lambda: len(harness.clouds) >= 3, 20), log.read_text()
+    assert all(c.width == 0 and len(c.data) == 0 for c in harness.clouds)
+
+
+def test_detector_node_sigterm_exits_zero(run):
+    process, harness, log = run()
+    _send(harness, [500.0, 500.1, 500.2])
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(timeout=20) == 0
+    assert 'Traceback' not in log.read_text()
+
+
+def _call(harness, srv_type, name, request):
+    client = harness.node.create_client(srv_type, name)
+    assert client.wait_for_service(timeout_sec=10)
+    future = client.call_async(request)
+    assert harness.wait_for(future.done, 10)
+    return future.result()
+
+
+def test_detector_node_parameters_visible(run, checkpoint):
+    _, harness, _ = run()
+    names = _call(harness, ListParameters, '/detector_node/list_parameters',
+                  ListParameters.Request()).result.names
+    assert set(PARAMETERS) <= set(names)
+    values = _call(harness, GetParameters, '/detector_node/get_parameters',
+                   GetParameters.Request(names=['checkpoint', 'conf_threshold']))
+    assert values.values[0].string_value == str(checkpoint)
+    assert values.values[1].double_value == pytest.approx(0.1)
+    described = _call(harness, DescribeParameters, '/detector_node/describe_parameters',
+                      DescribeParameters.Request(names=['nms_threshold', 'transport']))
+    nms, transport = described.descriptors
+    assert nms.description and nms.floating_point_range[0].to_value == 1.0
+    assert 'compressed' in transport.additional_constraints
+
+
+def test_detector_node_use_sim_time(run):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rosgraph_msgs.msg import Clock
+    _, harness, _ = run(use_sim_time=True)
+    clock_pub = harness.node.create_publisher(Clock, '/clock', 10)
+    diagnostics = []
+    harness.node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
+    sim = make_header(5000.0, '').stamp
+
+    def sim_stamped():
+        clock_pub.publish(Clock(clock=sim))
+        return any(stamp_to_seconds(d.header.stamp) >= 5000.0 for d in diagnostics)
+
+    assert harness.wait_for(sim_stamped, 20)
+    assert all(stamp_to_seconds(d.header.stamp) < 5001.0 for d in diagnostics
+               if stamp_to_seconds(d.header.stamp) >= 5000.0)
+
+
+def test_detector_node_bad_checkpoint_stops_with_one_line(tmp_path):
+    from ros_harness import ros_env
+    import subprocess
+    bad = tmp_path / 'bad.safetensors'
+    bad.write_bytes(b'junk')
+    run = subprocess.run([str(NODE), '--ros-args', '-p', f'checkpoint:={bad}'],
+                         env=ros_env(99), capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2
+    lines = [line for line in run.stderr.splitlines() if line.strip()]
+    assert lines == [f'detector_node: error: {bad}: truncated: 4 bytes']
+
+
+def test_detector_node_diagnostics_report_stale_input(run):
+    from diagnostic_msgs.msg import DiagnosticArray
+    _, harness, _ = run(stale_after_s=0.2)
+    diagnostics = []
+    harness.node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
+    _send(harness, [600.0, 600.1])
+    assert harness.wait_for(lambda: len(harness.clouds) == 2, 10)
+
+    def stale_after_frames():
+        return [s for d in diagnostics for s in d.status if s.message == 'stale input' and
+                {kv.key: kv.value for kv in s.values}['buffer_fill'] == f'2/{SEQ}']
+
+    assert harness.wait_for(stale_after_frames, 10)
+    values = {kv.key: kv.value for kv in stale_after_frames()[-1].values}
+    assert {'processing_ms', 'pipeline_latency_ms', 'dropped', 'buffer_fill'} <= set(values)
+    assert int(values['processed']) >= 2 and values['window_resets'] != '0'
+    assert not math.isnan(float(values['processing_ms']))
