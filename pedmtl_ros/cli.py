@@ -120,6 +120,72 @@ def cmd_arch(args):
     return 0
 
 
+def cmd_info(args):
+    """
+    Run ``pedmtl info``: summarise a PIE or JAAD dataset.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.data.summary import format_summary, summarize
+    summary = summarize(args.root)
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    return 0
+
+
+def cmd_synth(args):
+    """
+    Run ``pedmtl synth``: write a mini-PIE dataset.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.data.synthetic import generate, SynthConfig
+    width, height = _size(args.size)
+    config = SynthConfig(videos=args.videos, seconds=args.seconds, seed=args.seed, width=width,
+                         height=height, jaad_root=args.jaad)
+    written = generate(args.out, config)
+    print(f'wrote {len(written)} videos of {args.seconds:g} s at {width}x{height} to {args.out}')
+    return 0
+
+
+def _size(text):
+    try:
+        width, height = (int(v) for v in text.lower().split('x'))
+    except ValueError:
+        raise ValueError(f'--size must look like 1920x1080, got {text!r}') from None
+    return width, height
+
+
+def cmd_bag(args):
+    """
+    Run ``pedmtl bag``: write a rosbag2 bag of one PIE-layout video.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.data.bags import make_pie_bag
+    from pedmtl_ros.geometry import PIE_CALIBRATION, read_calibration
+    calibration = read_calibration(args.calibration) if args.calibration else PIE_CALIBRATION
+    set_id, video_id, count = make_pie_bag(args.root, args.out, args.set, args.video,
+                                           args.start, args.end, args.compressed, calibration,
+                                           progress=not args.quiet)
+    print(f'wrote {count} frames of {set_id}/{video_id} to {args.out}')
+    return 0
+
+
+def cmd_play(args):
+    """
+    Run ``pedmtl play``: publish a bag through rclpy.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.ros.player import play
+    play(args.bag, args.rate, args.loop, args.clock, args.topics or None, args.wait)
+    return 0
+
+
 def build_parser():
     """
     Build the argument parser.
@@ -148,6 +214,42 @@ def build_parser():
     arch.add_argument('--config', default='paper', help='paper, edge, or a Darknet cfg file')
     arch.add_argument('--layer', type=int, default=18, help='tapped conv layer (18)')
     arch.set_defaults(func=cmd_arch)
+
+    info = verbs.add_parser('info', help='summarise a PIE or JAAD dataset')
+    info.add_argument('root', help='the dataset root')
+    info.add_argument('--json', action='store_true', help='print JSON')
+    info.set_defaults(func=cmd_info)
+
+    synth = verbs.add_parser('synth', help='write a synthetic mini-PIE dataset')
+    synth.add_argument('out', help='the output root (new or empty)')
+    synth.add_argument('--videos', type=int, default=12, help='videos over set01..06 (12)')
+    synth.add_argument('--seconds', type=float, default=10.0, help='seconds per video (10)')
+    synth.add_argument('--seed', type=int, default=0, help='the seed (0)')
+    synth.add_argument('--size', default='1920x1080', help='frame size (PIE: 1920x1080)')
+    synth.add_argument('--jaad', help='a JAAD root whose pedestrian tracks some walkers replay')
+    synth.set_defaults(func=cmd_synth)
+
+    bag = verbs.add_parser('bag', help='write a rosbag2 (MCAP) bag of a PIE-layout video')
+    bag.add_argument('root', help='the dataset root')
+    bag.add_argument('out', help='the bag directory to create')
+    bag.add_argument('--set', help='setXX (default: the first test set with a clip)')
+    bag.add_argument('--video', help='video_XXXX (default: the first in the set)')
+    bag.add_argument('--start', type=int, default=0, help='first frame (0)')
+    bag.add_argument('--end', type=int, help='one past the last frame (default: all)')
+    bag.add_argument('--compressed', action='store_true', help='JPEG CompressedImage')
+    bag.add_argument('--calibration', help='a PIE calibration_data.json (default: built in)')
+    bag.add_argument('--quiet', action='store_true', help='no progress bar')
+    bag.set_defaults(func=cmd_bag)
+
+    play = verbs.add_parser('play', help='publish a bag through rclpy with its timing')
+    play.add_argument('bag', help='the bag directory')
+    play.add_argument('--rate', type=float, default=1.0, help='speed factor (1.0)')
+    play.add_argument('--loop', action='store_true', help='play again at the end')
+    play.add_argument('--clock', action='store_true', help='publish /clock')
+    play.add_argument('--topics', nargs='+', help='only these topics')
+    play.add_argument('--wait', type=float, default=2.0,
+                      help='seconds to wait for subscribers on every topic first (2)')
+    play.set_defaults(func=cmd_play)
     return parser
 
 

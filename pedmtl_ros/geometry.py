@@ -9,6 +9,37 @@ PIE_INTRINSICS = (1004.8374471951423, 1004.3912782107128, 960.1025514993675, 573
 PIE_SIZE = (1080, 1920)
 PIE_CAMERA_HEIGHT_M = 1.27
 PIE_CAMERA_PITCH_DEG = -10.0
+PIE_DISTORTION = (-0.02748054291929438, -0.007055051080370751, -0.039625194298025156,
+                  0.019310795479533783)
+
+
+def read_calibration(path):
+    """
+    Read a PIE ``calibration_data.json``.
+
+    :param path: the file
+    :returns: ``{'intrinsics': (fx, fy, cx, cy), 'size': (height, width), 'distortion':
+        (k1..k4), 'height_m': h, 'pitch_deg': p}``
+    :raises InputError: when it is missing or lacks a field
+    """
+    import json
+    from pedmtl_ros.errors import InputError
+    try:
+        data = json.loads(open(path, encoding='utf-8').read())
+        k = data['K']
+        return {'intrinsics': (float(k[0][0]), float(k[1][1]), float(k[0][2]), float(k[1][2])),
+                'size': (int(data['dim'][1]), int(data['dim'][0])),
+                'distortion': tuple(float(d[0]) for d in data['D']),
+                'height_m': float(data['cam_height_mm']) / 1000.0,
+                'pitch_deg': float(data['cam_pitch_deg'])}
+    except OSError as exc:
+        raise InputError(str(path), f'cannot read calibration ({exc.strerror})') from None
+    except (ValueError, KeyError, IndexError, TypeError) as exc:
+        raise InputError(str(path), f'bad calibration JSON ({exc!r})') from None
+
+
+PIE_CALIBRATION = {'intrinsics': PIE_INTRINSICS, 'size': PIE_SIZE, 'distortion': PIE_DISTORTION,
+                   'height_m': PIE_CAMERA_HEIGHT_M, 'pitch_deg': PIE_CAMERA_PITCH_DEG}
 
 
 def scale_intrinsics(intrinsics, from_size, to_size):

@@ -4,8 +4,9 @@ import cv2
 import numpy as np
 from pedmtl_ros.errors import MessageError
 from pedmtl_ros.ros.conversions import (cloud_to_table, compressed_to_rgb, image_to_rgb,
-                                        INTENT_DTYPE, intent_table, make_header, rgb_to_image,
-                                        seconds_to_stamp, stamp_to_seconds, table_to_cloud)
+                                        make_header, rgb_to_image, seconds_to_stamp,
+                                        stamp_to_seconds, table_to_cloud)
+from pedmtl_ros.schema import INTENT_DTYPE, intent_table
 import pytest
 from sensor_msgs.msg import CompressedImage, Image
 

@@ -2,7 +2,7 @@
 Pure conversions between ROS messages and numpy arrays (no cv_bridge).
 
 ``/pedestrians/intent`` is a ``sensor_msgs/PointCloud2`` used as a typed table, one point per
-pedestrian, with the fields of :data:`INTENT_DTYPE`.
+pedestrian, with the fields of :data:`pedmtl_ros.schema.INTENT_DTYPE`.
 """
 
 import struct
@@ -10,7 +10,9 @@ import struct
 from builtin_interfaces.msg import Time
 import cv2
 import numpy as np
+from pedmtl_ros import schema
 from pedmtl_ros.errors import MessageError
+from pedmtl_ros.schema import INTENT_DTYPE
 from sensor_msgs.msg import Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
@@ -23,19 +25,8 @@ ENCODINGS = {
     'mono8': (1, cv2.COLOR_GRAY2RGB),
 }
 
-# names, types and offsets of the /pedestrians/intent table (point_step 44, little-endian)
-INTENT_DTYPE = np.dtype({
-    'names': ['x', 'y', 'z', 'u_min', 'v_min', 'u_max', 'v_max', 'score', 'p_cross', 'intent',
-              'track_id'],
-    'formats': ['<f4'] * 9 + ['u1', '<i4'],
-    'offsets': [0, 4, 8, 12, 16, 20, 24, 28, 32, 36, 40],
-    'itemsize': 44,
-})
-_DATATYPES = {'<f4': PointField.FLOAT32, 'u1': PointField.UINT8, '<i4': PointField.INT32}
-INTENT_FIELDS = tuple(
-    PointField(name=name, offset=INTENT_DTYPE.fields[name][1],
-               datatype=_DATATYPES[INTENT_DTYPE.fields[name][0].str.replace('|', '')], count=1)
-    for name in INTENT_DTYPE.names)
+INTENT_FIELDS = tuple(PointField(name=name, offset=offset, datatype=datatype, count=count)
+                      for name, offset, datatype, count in schema.INTENT_FIELDS)
 
 
 def stamp_to_seconds(stamp):
@@ -154,22 +145,6 @@ def rgb_to_image(rgb, header):
     bgr = np.ascontiguousarray(rgb[..., ::-1])
     return Image(header=header, height=bgr.shape[0], width=bgr.shape[1], encoding='bgr8',
                  is_bigendian=0, step=bgr.shape[1] * 3, data=bgr.tobytes())
-
-
-def intent_table(count):
-    """
-    Allocate an ``/pedestrians/intent`` table.
-
-    :param count: the number of pedestrians
-    :returns: a structured array of :data:`INTENT_DTYPE`, positions and ``p_cross`` NaN,
-        ``intent`` 255, ``track_id`` -1
-    """
-    table = np.zeros(count, dtype=INTENT_DTYPE)
-    for name in ('x', 'y', 'z', 'p_cross'):
-        table[name] = np.nan
-    table['intent'] = 255
-    table['track_id'] = -1
-    return table
 
 
 def table_to_cloud(table, header):

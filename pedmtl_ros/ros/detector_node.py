@@ -23,6 +23,7 @@ from pedmtl_ros.geometry import (ground_points, PIE_CAMERA_HEIGHT_M, PIE_CAMERA_
                                  PIE_INTRINSICS, PIE_SIZE, scale_intrinsics)
 from pedmtl_ros.ros import conversions
 from pedmtl_ros.sampling import FrameSampler, RESET, SKIP
+from pedmtl_ros.schema import intent_table
 from pedmtl_ros.tracking import IoUTracker
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
@@ -270,7 +271,7 @@ class DetectorNode(Node):
         :returns: a structured array of :data:`~pedmtl_ros.ros.conversions.INTENT_DTYPE`
         """
         peds = result.pedestrians
-        table = conversions.intent_table(len(peds))
+        table = intent_table(len(peds))
         if not peds:
             self.tracker.update(np.zeros((0, 4)))
             return table

@@ -1,0 +1,121 @@
+"""
+``pedmtl play``: publish a rosbag2 bag through rclpy with its recorded timing.
+
+It is the replay tool for pip installs, where the rosbag2 CLI is not available; on a Jazzy
+machine ``ros2 bag play`` plays the same bags. Messages go out as the serialised CDR stored in
+the bag, so no conversion happens on the way. ``--clock`` publishes ``/clock`` as
+``ros2 bag play --clock`` does, from the bag's log times.
+"""
+
+import importlib
+import time
+
+from pedmtl_ros.errors import InputError
+import rclpy
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+
+
+def message_class(msgtype):
+    """
+    Import the rclpy class of a bag's type string.
+
+    :param msgtype: e.g. ``sensor_msgs/msg/Image``
+    :returns: the message class
+    :raises InputError: when the type is not installed
+    """
+    try:
+        package, kind, name = msgtype.split('/')
+        return getattr(importlib.import_module(f'{package}.{kind}'), name)
+    except (ValueError, ImportError, AttributeError):
+        raise InputError(msgtype, 'message type not available in this ROS install') from None
+
+
+def _stamp(nanos):
+    from builtin_interfaces.msg import Time
+    return Time(sec=nanos // 10**9, nanosec=nanos % 10**9)
+
+
+def play(path, rate=1.0, loop=False, clock=False, topics=None, wait_s=2.0, clock_hz=40.0,
+         log=print):
+    """
+    Play a bag until its end (or forever with ``loop``).
+
+    :param path: the bag directory
+    :param rate: playback speed factor
+    :param loop: start again at the end
+    :param clock: publish ``/clock`` from the bag's times
+    :param topics: the topics to play (``None``: all)
+    :param wait_s: at most this many seconds to wait for a subscriber on every topic
+    :param clock_hz: the ``/clock`` rate while waiting between messages
+    :param log: where progress lines go
+    :returns: the number of messages published
+    :raises InputError: when the bag is unreadable or names an unknown topic
+    :raises ValueError: for a non-positive rate
+    """
+    from rosbags.rosbag2 import Reader
+    if not rate > 0:
+        raise ValueError(f'rate must be positive, got {rate}')
+    try:
+        reader = Reader(path)
+        reader.open()
+    except Exception as exc:
+        raise InputError(str(path), f'unreadable bag ({str(exc).splitlines()[0][:160]})') \
+            from None
+    try:
+        available = {c.topic: c for c in reader.connections}
+        unknown = sorted(set(topics or ()) - set(available))
+        if unknown:
+            raise InputError(str(path), f'no topics {unknown} in the bag (it has '
+                                        f'{sorted(available)})')
+        chosen = [c for c in reader.connections if topics is None or c.topic in topics]
+        rclpy.init()
+        node = rclpy.create_node('pedmtl_player')
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        publishers = {c.id: node.create_publisher(message_class(c.msgtype), c.topic, qos)
+                      for c in chosen}
+        clock_pub = node.create_publisher(Clock, '/clock', 10) if clock else None
+        # give subscribers up to wait_s to match every topic, as `ros2 bag play` users wait
+        # with --delay; a topic nobody subscribes to does not hold playback past wait_s
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline and not all(p.get_subscription_count()
+                                                      for p in publishers.values()):
+            time.sleep(0.05)
+        sent = 0
+        try:
+            while True:
+                start_wall = time.monotonic()
+                first = None
+                for connection, timestamp, raw in reader.messages(connections=chosen):
+                    if not rclpy.ok():
+                        return sent
+                    first = timestamp if first is None else first
+                    due = start_wall + (timestamp - first) / 1e9 / rate
+                    while True:
+                        left = due - time.monotonic()
+                        if left <= 0:
+                            break
+                        if clock_pub is not None:
+                            elapsed = (time.monotonic() - start_wall) * rate
+                            clock_pub.publish(Clock(clock=_stamp(first + int(elapsed * 1e9))))
+                        time.sleep(min(left, 1.0 / clock_hz))
+                    if clock_pub is not None:
+                        clock_pub.publish(Clock(clock=_stamp(timestamp)))
+                    publishers[connection.id].publish(bytes(raw))
+                    sent += 1
+                log(f'played {sent} messages from {path}')
+                if not loop or not rclpy.ok():
+                    break
+        finally:
+            for publisher in list(publishers.values()) + [clock_pub]:
+                if publisher is not None and rclpy.ok():
+                    publisher.wait_for_all_acked(Duration(seconds=1.0))
+            node.destroy_node()
+            rclpy.try_shutdown()
+        return sent
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        reader.close()

@@ -1,0 +1,72 @@
+"""`pedmtl play`: publish a bag through rclpy, subscribe, compare with the bag."""
+
+import os
+import subprocess
+import time
+
+import numpy as np
+from pedmtl_ros.data import bags
+import pytest
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from ros_harness import INSTALL, ros_env
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Image
+
+PEDMTL = INSTALL / 'lib' / 'pedmtl_ros' / 'pedmtl'
+pytestmark = pytest.mark.skipif(not PEDMTL.exists(), reason='no colcon install (make install)')
+
+
+@pytest.fixture(scope='module')
+def bag(tmp_path_factory):
+    out = tmp_path_factory.mktemp('play') / 'small_bag'
+    frames = [np.full((360, 640, 3), i * 10, np.uint8) for i in range(12)]
+    bags.write_frames_bag(out, frames, progress=False)
+    return out
+
+
+def _listen(domain, argv, seconds=30):
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    node = rclpy.create_node('play_listener', context=context)
+    images, clocks = [], []
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(Image, bags.IMAGE_TOPIC, images.append, qos)
+    node.create_subscription(Clock, '/clock', clocks.append, 100)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    process = subprocess.Popen([str(PEDMTL), 'play'] + argv, env=ros_env(domain),
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    end = time.monotonic() + seconds
+    while process.poll() is None and time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.02)
+    for _ in range(20):
+        executor.spin_once(timeout_sec=0.02)
+    output = process.communicate(timeout=10)[0] if process.poll() is not None else ''
+    if process.poll() is None:
+        process.kill()
+    executor.shutdown()
+    node.destroy_node()
+    rclpy.shutdown(context=context)
+    return process.returncode, output, images, clocks
+
+
+def test_play_publishes_every_image_with_recorded_stamps(bag):
+    domain = 150 + os.getpid() % 50
+    code, output, images, clocks = _listen(domain, [str(bag), '--clock', '--rate', '2.0'])
+    assert code == 0, output
+    assert 'played 24 messages' in output  # 12 images and 12 camera infos
+    stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in images]
+    assert stamps == pytest.approx([i / 30 for i in range(12)], abs=1e-6)
+    assert [int(np.asarray(m.data)[0]) for m in images] == [i * 10 for i in range(12)]
+    clock_times = [c.clock.sec + c.clock.nanosec * 1e-9 for c in clocks]
+    assert clock_times and max(clock_times) == pytest.approx(11 / 30, abs=1e-6)
+    assert clock_times == sorted(clock_times)
+
+
+def test_play_topic_filter_and_bad_bag(bag, tmp_path):
+    domain = 151 + os.getpid() % 50
+    code, output, images, _ = _listen(domain, [str(bag), '--topics', bags.INFO_TOPIC])
+    assert code == 0 and images == [] and 'played 12 messages' in output
+    code, output, _, _ = _listen(domain, [str(tmp_path / 'nothing')], seconds=20)
+    assert code == 2 and output.startswith('pedmtl: error: ') and output.count('\n') == 1
