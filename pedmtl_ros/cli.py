@@ -186,6 +186,66 @@ def cmd_play(args):
     return 0
 
 
+def cmd_train(args):
+    """
+    Run ``pedmtl train``.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.train import train, TrainConfig
+    config = TrainConfig(mode=args.mode, preset=args.config, fps=args.fps, epochs=args.epochs,
+                         batch_size=args.batch, lr=args.lr, patience=args.patience,
+                         seed=args.seed, tap_layer=args.layer,
+                         steps_per_epoch=args.steps_per_epoch, val_samples=args.val_samples,
+                         device=args.device, cache_dir=args.cache or '')
+    result = train(args.root, args.out, config, init=args.init, resume=args.resume)
+    print(f'best validation loss {result["best_val_loss"]:.4f} after {result["epochs_run"]} '
+          f'epochs: {result["best"]}')
+    return 0
+
+
+def cmd_eval(args):
+    """
+    Run ``pedmtl eval``: intention and detection metrics on the test split.
+
+    ``--layer 17..20`` with a ``--checkpoint`` holding ``{layer}`` evaluates one checkpoint per
+    tapped layer, the paper's Table 2.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.evaluate import evaluate, format_result, parse_layers, to_json, write_roc
+    layers = parse_layers(args.layer) if args.layer else [None]
+    if len(layers) > 1 and (not args.checkpoint or '{layer}' not in args.checkpoint):
+        raise ValueError('a layer range needs --checkpoint with a {layer} placeholder')
+    results = []
+    for layer in layers:
+        checkpoint = args.checkpoint.format(layer=layer) if args.checkpoint else None
+        result = evaluate(args.root, checkpoint, batch=args.batch, device=args.device,
+                          cache_dir=args.cache, progress=not args.json)
+        if layer is not None and result['tap_layer'] != layer:
+            raise ValueError(f'{checkpoint} taps conv {result["tap_layer"]}, not {layer}')
+        if args.out:
+            out = Path(args.out)
+            out.mkdir(parents=True, exist_ok=True)
+            stem = f'layer{result["tap_layer"]}_' if len(layers) > 1 else ''
+            write_roc(result, out / f'{stem}roc.png')
+            (out / f'{stem}eval.json').write_text(to_json(result))
+        results.append(result)
+        if not args.json:
+            print(format_result(result))
+    if args.json:
+        print(to_json(results[0] if len(results) == 1 else {'layers': results}))
+    elif len(results) > 1:
+        print('\nTable 2 (tapped layer sweep, all peds):')
+        for r in results:
+            print(f'  conv {r["tap_layer"]}: accuracy {r["accuracy"]:.3f}, F1 {r["f1"]:.3f}, '
+                  f'AUC {r["auc"]:.3f}, balanced accuracy {r["balanced_accuracy"]:.3f} '
+                  f'(always-cross accuracy {r["trivial_accuracy"]:.3f})')
+    return 0
+
+
 def build_parser():
     """
     Build the argument parser.
@@ -240,6 +300,38 @@ def build_parser():
     bag.add_argument('--calibration', help='a PIE calibration_data.json (default: built in)')
     bag.add_argument('--quiet', action='store_true', help='no progress bar')
     bag.set_defaults(func=cmd_bag)
+
+    train = verbs.add_parser('train', help='train the detector, the ConvLSTM head, or both')
+    train.add_argument('root', help='a PIE-layout dataset (real PIE or mini-PIE)')
+    train.add_argument('--mode', required=True, choices=('detector', 'auxiliary', 'multitask'))
+    train.add_argument('--config', default='edge', choices=('paper', 'edge'))
+    train.add_argument('--out', default='runs/latest', help='the run directory')
+    train.add_argument('--init', help='start from this checkpoint (auxiliary: the detector)')
+    train.add_argument('--resume', help='continue a run from its last.safetensors')
+    train.add_argument('--fps', type=float, default=10.0, help='training frame rate (10)')
+    train.add_argument('--epochs', type=int, default=20)
+    train.add_argument('--batch', type=int, default=8)
+    train.add_argument('--lr', type=float, default=1e-3)
+    train.add_argument('--patience', type=int, default=5)
+    train.add_argument('--seed', type=int, default=0)
+    train.add_argument('--layer', type=int, help='tapped conv layer (default: as --init, or 18)')
+    train.add_argument('--steps-per-epoch', type=int, default=0, help='cap (0: all)')
+    train.add_argument('--val-samples', type=int, default=0, help='cap (0: all)')
+    train.add_argument('--device', default='cpu')
+    train.add_argument('--cache', help='frame cache directory (~/.cache/pedmtl_ros)')
+    train.set_defaults(func=cmd_train)
+
+    evaluation = verbs.add_parser('eval', help='intention and detection metrics (test split)')
+    evaluation.add_argument('root', help='a PIE-layout dataset (real PIE or mini-PIE)')
+    evaluation.add_argument('--checkpoint', help='default: the shipped demo weights; may hold '
+                                                 '{layer} for a --layer range')
+    evaluation.add_argument('--layer', help='N or A..B (e.g. 17..20: Table 2 of the paper)')
+    evaluation.add_argument('--json', action='store_true', help='print JSON')
+    evaluation.add_argument('--out', help='write roc.png and eval.json here')
+    evaluation.add_argument('--batch', type=int, default=8)
+    evaluation.add_argument('--device', default='cpu')
+    evaluation.add_argument('--cache', help='frame cache directory (~/.cache/pedmtl_ros)')
+    evaluation.set_defaults(func=cmd_eval)
 
     play = verbs.add_parser('play', help='publish a bag through rclpy with its timing')
     play.add_argument('bag', help='the bag directory')

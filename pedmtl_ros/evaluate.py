@@ -1,0 +1,226 @@
+"""
+Evaluation on the PIE intention protocol (test split), with honest metrics.
+
+Intention: each test window (15 samples of a pedestrian's ``exp_start_point ..
+critical_point`` range at the checkpoint's frame rate, stride 1) is scored by the crossing
+probability at the grid cell and anchor its ground-truth box is assigned to, the same
+assignment the training loss uses; tracking is the annotations' (the paper's oracle). Rows:
+all pedestrians, and pedestrians over 120 px (box height, frames below it dropped as
+PIEPredict drops them, though PIEPredict measured the width). Every row carries AUC,
+balanced accuracy, per-class recall and the always-cross baseline on the same windows.
+
+Detection: VOC all-point AP at IoU 0.5 per class on every sampled test frame.
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
+from pedmtl_ros.config import PIE_CLASSES
+from pedmtl_ros.data import pie
+from pedmtl_ros.data.frames import frame_step, FrameCache, split_videos, video_targets
+from pedmtl_ros.errors import InputError
+from pedmtl_ros.inference import detections_from_raw
+from pedmtl_ros.metrics import average_precision, binary_metrics, match_detections, roc_curve
+from pedmtl_ros.model.box_coding import encode_targets
+from pedmtl_ros.model.multitask import intention_probs
+from pedmtl_ros.progress import Progress
+import torch
+
+ROWS = (('all peds', 0.0), ('peds > 120 px', 120.0))
+
+
+def parse_layers(text):
+    """
+    Parse ``18`` or ``17..20``.
+
+    :param text: the ``--layer`` value
+    :returns: a list of layer numbers
+    :raises ValueError: for another form
+    """
+    try:
+        if '..' in text:
+            first, last = (int(v) for v in text.split('..'))
+            return list(range(first, last + 1))
+        return [int(text)]
+    except ValueError:
+        raise ValueError(f'--layer must be N or A..B, got {text!r}') from None
+
+
+@torch.no_grad()
+def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_dir=None,
+             conf_threshold=0.01, progress=True):
+    """
+    Evaluate a checkpoint.
+
+    :param root: a PIE-layout dataset root
+    :param checkpoint: the checkpoint (default: the shipped demo weights)
+    :param split: the protocol split (``test``)
+    :param batch: frames per trunk batch
+    :param device: ``cpu`` or ``cuda``
+    :param cache_dir: the frame cache (default ``~/.cache/pedmtl_ros``)
+    :param conf_threshold: the lowest detection score kept for AP
+    :param progress: draw progress bars
+    :returns: a JSON-ready dict: ``accuracy``, ``f1``, ``auc``, ``balanced_accuracy``,
+        ``trivial_accuracy``, ``trivial_f1`` (the all-peds row), ``rows`` (each row's
+        metrics), ``map50`` (per class and ``mean``), ``roc`` (all-peds curve), and facts
+    :raises InputError: when the split has no clips with annotations
+    """
+    from pedmtl_ros.train import default_cache_dir
+    path = Path(checkpoint) if checkpoint else default_checkpoint()
+    loaded = load_checkpoint(path, device)
+    model, fps = loaded['model'], loaded['fps']
+    dataset = pie.PieDataset(root)
+    step, seq = frame_step(fps), model.config.seq_len
+    cache = FrameCache(dataset, cache_dir or default_cache_dir(), model.detector.input_size,
+                       fps)
+    videos = [video_targets(dataset, *sv) for sv in split_videos(dataset, split)]
+    if not videos:
+        raise InputError(str(root), f'no {split} videos with clips and annotations')
+    index = {(v.set_id, v.video_id): i for i, v in enumerate(videos)}
+    ped_class = model.config.pedestrian_class
+    num_classes = model.detector.num_classes
+    det_scores = {c: [] for c in range(num_classes)}
+    det_hits = {c: [] for c in range(num_classes)}
+    truth_count = dict.fromkeys(range(num_classes), 0)
+    # windows per row: (video, end frame, ped id, label)
+    rows = {}
+    for name, min_height in ROWS:
+        tracks = [t for t in dataset.intention_tracks(split, min_height)
+                  if (t.set_id, t.video_id) in index]
+        rows[name] = [(index[(t.set_id, t.video_id)], end, t.ped_id, t.label)
+                      for t in tracks for end in [f for f in t.frames.tolist()
+                                                  if f % step == 0][seq - 1::1]]
+    ends = {(v, f) for windows in rows.values() for v, f, _, _ in windows}
+    probs = {}
+    total = sum(len(cache.frames(v.set_id, v.video_id)) for v in videos)
+    bar = Progress(f'evaluating {path.name}', total) if progress else None
+    for vi, video in enumerate(videos):
+        frames = cache.frames(video.set_id, video.video_id)
+        taps = []
+        for start in range(0, len(frames), batch):
+            chunk = torch.from_numpy(np.array(frames[start:start + batch]))
+            # [B, H, W, 3] -> [B, 3, H, W]
+            x = chunk.permute(0, 3, 1, 2).float().div_(255.0).to(device)
+            tap, trunk_cache = model.detector.trunk(x)
+            raw = model.detector.rest(trunk_cache)
+            taps.append(tap.cpu())
+            for b in range(x.shape[0]):
+                frame = (start + b) * step
+                gt = video.boxes.get(frame)
+                if gt is None:
+                    continue
+                found = detections_from_raw(raw[b:b + 1], model.detector,
+                                            (video.height, video.width), conf_threshold, 0.45)
+                gt_px = gt * np.array([video.width, video.height] * 2)
+                for c in range(num_classes):
+                    mine = (found.labels == c).cpu().numpy()
+                    truth = gt_px[video.labels[frame] == c]
+                    truth_count[c] += len(truth)
+                    scores = found.scores.cpu().numpy()[mine]
+                    det_scores[c].extend(scores.tolist())
+                    det_hits[c].extend(match_detections(found.boxes.cpu().numpy()[mine], scores,
+                                                        truth).tolist())
+            if bar:
+                bar.update(x.shape[0])
+        taps = torch.cat(taps)
+        wanted = sorted(f for v, f in ends if v == vi)
+        for start in range(0, len(wanted), batch):
+            chunk = wanted[start:start + batch]
+            window = torch.stack([taps[f // step - seq + 1:f // step + 1] for f in chunk])
+            p = intention_probs(model.intent(window.to(device)).float()).cpu()
+            for f, pf in zip(chunk, p):
+                probs[(vi, f)] = pf  # [A, H, W]
+    if bar:
+        bar.close()
+    result = {'checkpoint': str(path), 'split': split, 'fps': fps, 'seq_len': seq,
+              'tap_layer': model.config.tap_layer, 'model': model.config.name,
+              'association': 'ground-truth box -> its responsible (i, j, k) (oracle tracking)',
+              'rows': {}}
+    anchors = model.detector.anchors
+    for name, windows in rows.items():
+        labels, scores = [], []
+        for v, f, ped_id, label in windows:
+            video = videos[v]
+            row = video.ped_ids[f].index(ped_id)
+            box = torch.from_numpy(video.boxes[f][row:row + 1])
+            coded = encode_targets(box, model.detector.grid, anchors)
+            p = probs[(v, f)]
+            scores.append(float(p[coded['anchor'][0], coded['row'][0], coded['col'][0]]))
+            labels.append(label)
+        metrics = binary_metrics(labels, scores)
+        result['rows'][name] = metrics
+        if name == ROWS[0][0]:
+            result.update({k: metrics[k] for k in ('accuracy', 'f1', 'auc',
+                                                   'balanced_accuracy', 'trivial_accuracy',
+                                                   'trivial_f1')})
+            try:
+                fpr, tpr = roc_curve(labels, scores)
+                result['roc'] = {'fpr': fpr.tolist(), 'tpr': tpr.tolist()}
+            except ValueError:
+                result['roc'] = None
+    aps = {PIE_CLASSES[c] if c < len(PIE_CLASSES) else f'class_{c}':
+           average_precision(det_scores[c], det_hits[c], truth_count[c])
+           for c in range(num_classes)}
+    finite = [a for a in aps.values() if np.isfinite(a)]
+    aps['mean'] = float(np.mean(finite)) if finite else float('nan')
+    result['map50'] = aps
+    result['pedestrian_ap50'] = aps[PIE_CLASSES[ped_class]]
+    return result
+
+
+def format_result(result):
+    """
+    Render an evaluation as text (accuracy always beside its baselines).
+
+    :param result: the dict of :func:`evaluate`
+    :returns: a multi-line string
+    """
+    lines = [f'{result["checkpoint"]}: {result["model"]}, tap conv {result["tap_layer"]}, '
+             f'{result["seq_len"]} frames at {result["fps"]:g} fps, {result["split"]} split',
+             f'{"row":<15}{"windows":>8}{"acc":>8}{"F1":>7}{"AUC":>7}{"bal.acc":>9}'
+             f'{"rec+":>7}{"rec-":>7}{"always-cross acc":>18}{"F1":>7}']
+    for name, m in result['rows'].items():
+        lines.append(f'{name:<15}{m["count"]:>8d}{m["accuracy"]:>8.3f}{m["f1"]:>7.3f}'
+                     f'{m["auc"]:>7.3f}{m["balanced_accuracy"]:>9.3f}{m["recall_cross"]:>7.3f}'
+                     f'{m["recall_not_cross"]:>7.3f}{m["trivial_accuracy"]:>18.3f}'
+                     f'{m["trivial_f1"]:>7.3f}')
+    lines.append('detection AP@0.5: ' + ', '.join(f'{k} {v:.3f}'
+                                                  for k, v in result['map50'].items()))
+    return '\n'.join(lines)
+
+
+def write_roc(result, path):
+    """
+    Plot the all-peds ROC curve.
+
+    :param result: the dict of :func:`evaluate`
+    :param path: the PNG to write
+    :returns: the path, or ``None`` without a curve
+    """
+    from pedmtl_ros.plotting import line_plot
+    if not result.get('roc'):
+        return None
+    roc = result['roc']
+    return line_plot(path, {f'AUC {result["auc"]:.3f}': (roc['fpr'], roc['tpr'])},
+                     'false positive rate', 'true positive rate', 'intention ROC (all peds)',
+                     diagonal=True)
+
+
+def to_json(result):
+    """
+    Serialise with NaN as null.
+
+    :param result: the dict of :func:`evaluate`
+    :returns: a JSON string
+    """
+    def clean(value):
+        if isinstance(value, float) and not np.isfinite(value):
+            return None
+        if isinstance(value, dict):
+            return {k: clean(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [clean(v) for v in value]
+        return value
+    return json.dumps(clean(result), indent=2)

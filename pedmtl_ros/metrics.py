@@ -1,0 +1,130 @@
+"""
+Metrics for intention and detection, with the trivial baseline always beside them.
+
+PIE's intention test set is 82% positive, so accuracy and F1 alone flatter any model: every
+report here carries AUC, balanced accuracy, per-class recall and the always-"cross" baseline
+on the same windows.
+"""
+
+import numpy as np
+
+
+def roc_curve(labels, scores):
+    """
+    Compute the ROC curve.
+
+    :param labels: ``[N]`` 0/1
+    :param scores: ``[N]`` higher means more likely 1
+    :returns: ``(fpr, tpr)`` arrays from (0, 0) to (1, 1), one point per distinct score
+    :raises ValueError: when both classes are not present
+    """
+    labels = np.asarray(labels, dtype=np.int64)
+    scores = np.asarray(scores, dtype=np.float64)
+    pos, neg = int(labels.sum()), int((1 - labels).sum())
+    if pos == 0 or neg == 0:
+        raise ValueError('ROC needs both classes')
+    order = np.argsort(-scores, kind='stable')
+    s, y = scores[order], labels[order]
+    distinct = np.flatnonzero(np.diff(s)) if len(s) > 1 else np.array([], dtype=np.int64)
+    ends = np.concatenate([distinct, [len(s) - 1]])
+    tp = np.cumsum(y)[ends]
+    fp = (ends + 1) - tp
+    return np.concatenate([[0.0], fp / neg]), np.concatenate([[0.0], tp / pos])
+
+
+def auc(labels, scores):
+    """
+    Compute the area under the ROC curve (ties count one half).
+
+    :param labels: ``[N]`` 0/1
+    :param scores: ``[N]``
+    :returns: the AUC, or NaN when one class is absent
+    """
+    try:
+        fpr, tpr = roc_curve(labels, scores)
+    except ValueError:
+        return float('nan')
+    return float(np.trapezoid(tpr, fpr))
+
+
+def binary_metrics(labels, scores, threshold=0.5):
+    """
+    Score binary predictions.
+
+    :param labels: ``[N]`` 0/1 ground truth (1 = crossing)
+    :param scores: ``[N]`` predicted probabilities of 1
+    :param threshold: predict 1 at or above this
+    :returns: a dict with ``count``, ``positive_rate``, ``accuracy``, ``f1``, ``auc``,
+        ``balanced_accuracy``, ``recall_cross``, ``recall_not_cross``, ``precision``,
+        ``trivial_accuracy`` and ``trivial_f1`` (always predicting 1)
+    """
+    y = np.asarray(labels, dtype=np.int64)
+    p = (np.asarray(scores, dtype=np.float64) >= threshold).astype(np.int64)
+    n = len(y)
+    tp = int(((p == 1) & (y == 1)).sum())
+    tn = int(((p == 0) & (y == 0)).sum())
+    fp = int(((p == 1) & (y == 0)).sum())
+    fn = int(((p == 0) & (y == 1)).sum())
+
+    def ratio(a, b):
+        return a / b if b else float('nan')
+
+    recall_pos, recall_neg = ratio(tp, tp + fn), ratio(tn, tn + fp)
+    precision = ratio(tp, tp + fp)
+    f1 = ratio(2 * tp, 2 * tp + fp + fn)
+    rate = ratio(int(y.sum()), n)
+    return {'count': n, 'positive_rate': rate, 'accuracy': ratio(tp + tn, n), 'f1': f1,
+            'auc': auc(y, scores), 'balanced_accuracy': (recall_pos + recall_neg) / 2,
+            'recall_cross': recall_pos, 'recall_not_cross': recall_neg, 'precision': precision,
+            'trivial_accuracy': rate, 'trivial_f1': ratio(2 * rate, 1 + rate) if n else rate}
+
+
+def average_precision(scores, matched, num_truth):
+    """
+    Compute VOC all-point average precision.
+
+    :param scores: ``[D]`` detection scores
+    :param matched: ``[D]`` 1 when the detection matched an unmatched ground truth
+    :param num_truth: the number of ground-truth boxes
+    :returns: AP in [0, 1], or NaN without ground truth
+    """
+    if num_truth == 0:
+        return float('nan')
+    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind='stable')
+    hits = np.asarray(matched, dtype=np.float64)[order]
+    tp = np.cumsum(hits)
+    fp = np.cumsum(1 - hits)
+    recall = tp / num_truth
+    precision = tp / np.maximum(tp + fp, 1e-12)
+    mrec = np.concatenate([[0.0], recall, [1.0]])
+    mpre = np.concatenate([[0.0], precision, [0.0]])
+    for i in range(len(mpre) - 2, -1, -1):
+        mpre[i] = max(mpre[i], mpre[i + 1])
+    steps = np.flatnonzero(mrec[1:] != mrec[:-1])
+    return float(((mrec[steps + 1] - mrec[steps]) * mpre[steps + 1]).sum())
+
+
+def match_detections(det_boxes, det_scores, gt_boxes, iou_threshold=0.5):
+    """
+    Greedily match one image's detections of a class to its ground truth (VOC rule).
+
+    :param det_boxes: ``[D, 4]`` xyxy
+    :param det_scores: ``[D]``
+    :param gt_boxes: ``[G, 4]`` xyxy
+    :param iou_threshold: the IoU a match needs
+    :returns: ``[D]`` 0/1 in the order of ``det_boxes``
+    """
+    from pedmtl_ros.tracking import iou_matrix
+    det_boxes = np.asarray(det_boxes, dtype=np.float64).reshape(-1, 4)
+    gt_boxes = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 4)
+    matched = np.zeros(len(det_boxes), dtype=np.int64)
+    if not len(det_boxes) or not len(gt_boxes):
+        return matched
+    iou = iou_matrix(det_boxes, gt_boxes)
+    taken = np.zeros(len(gt_boxes), dtype=bool)
+    for d in np.argsort(-np.asarray(det_scores), kind='stable'):
+        best = int(np.argmax(np.where(taken, -1.0, iou[d])))
+        if not taken[best] and iou[d, best] >= iou_threshold:
+            taken[best] = True
+            matched[d] = 1
+    return matched

@@ -1,0 +1,336 @@
+"""
+Training, written as one readable loop (in the manner of nanoGPT).
+
+Three modes, as in the paper:
+
+- ``detector``: YOLOv2 on single frames, 4 classes, region loss;
+- ``auxiliary``: the detector (from ``--init``) frozen, only the ConvLSTM head trains on
+  windows of tapped features, which are computed once and cached;
+- ``multitask``: end to end, region loss on each window's last frame plus the intention loss.
+
+A run directory holds ``last.safetensors`` (with the optimiser state, for ``--resume``),
+``best.safetensors`` (lowest validation loss), ``metrics.csv`` and ``curves.png``. Shuffling
+and augmentation are seeded per epoch, so a resumed run repeats an uninterrupted one.
+
+Multi-GPU: ``torchrun --nproc_per_node=N -m pedmtl_ros.cli train ROOT --device cuda ...``
+runs PyTorch DDP, each rank on its share of every epoch's batches; rank 0 writes the run.
+"""
+
+import csv
+from dataclasses import asdict, dataclass, replace
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
+from pedmtl_ros.config import preset
+from pedmtl_ros.data import pie
+from pedmtl_ros.data.frames import (detection_samples, frame_step, FrameCache, split_videos,
+                                    video_targets, window_samples)
+from pedmtl_ros.errors import InputError
+from pedmtl_ros.model.loss import intention_loss, region_loss
+from pedmtl_ros.model.multitask import MultitaskNet
+from pedmtl_ros.progress import Progress
+import torch
+
+MODES = ('detector', 'auxiliary', 'multitask')
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """
+    Hyper-parameters of a run (stored in its checkpoints).
+
+    :param mode: ``detector``, ``auxiliary`` or ``multitask``
+    :param preset: ``paper`` or ``edge``
+    :param fps: the training frame rate; windows are ``seq_len`` frames at this rate
+    :param epochs: the most epochs
+    :param batch_size: samples per step
+    :param lr: Adam learning rate
+    :param weight_decay: Adam weight decay
+    :param patience: epochs without validation improvement before stopping
+    :param seed: the seed of initialisation, shuffling and augmentation
+    :param tap_layer: the conv layer feeding the ConvLSTM (``None``: the init checkpoint's,
+        else 18)
+    :param steps_per_epoch: cap on steps per epoch (0: every sample once)
+    :param val_samples: cap on validation samples (0: all)
+    :param intent_weight: weight of the intention loss in multitask mode
+    :param device: ``cpu`` or ``cuda``
+    :param cache_dir: where decoded frames are cached
+    """
+
+    mode: str
+    preset: str = 'edge'
+    fps: float = 10.0
+    epochs: int = 20
+    batch_size: int = 8
+    lr: float = 1e-3
+    weight_decay: float = 5e-4
+    patience: int = 5
+    seed: int = 0
+    tap_layer: int = None
+    steps_per_epoch: int = 0
+    val_samples: int = 0
+    intent_weight: float = 1.0
+    device: str = 'cpu'
+    cache_dir: str = ''
+
+    def __post_init__(self):
+        """
+        Check the values.
+
+        :raises ValueError: for an unknown mode or a non-positive size
+        """
+        if self.mode not in MODES:
+            raise ValueError(f'mode must be one of {MODES}, got {self.mode!r}')
+        if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
+            raise ValueError('epochs, batch_size and lr must be positive')
+        frame_step(self.fps)
+
+
+def default_cache_dir():
+    """
+    Give the frame cache directory.
+
+    :returns: ``$XDG_CACHE_HOME/pedmtl_ros`` (``~/.cache/pedmtl_ros``)
+    """
+    base = os.environ.get('XDG_CACHE_HOME') or Path.home() / '.cache'
+    return Path(base) / 'pedmtl_ros'
+
+
+def _targets(video, frame, flip):
+    boxes = torch.from_numpy(np.array(video.boxes[frame]))
+    if flip:
+        boxes = torch.stack([1 - boxes[:, 2], boxes[:, 1], 1 - boxes[:, 0], boxes[:, 3]], 1)
+    return {'boxes': boxes, 'labels': torch.from_numpy(video.labels[frame]),
+            'intent': torch.from_numpy(video.intent[frame])}
+
+
+def _image(cache, video, frame, flip, gain):
+    rgb = np.asarray(cache.frame(video.set_id, video.video_id, frame))
+    x = torch.from_numpy(rgb[:, ::-1].copy() if flip else rgb.copy())
+    # [H, W, 3] -> [3, H, W]
+    return (x.permute(2, 0, 1).float() * (gain / 255.0)).clamp_(0, 1)
+
+
+def _optimizer_tensors(optimizer):
+    state = optimizer.state_dict()
+    tensors = {f'optim.{index}.{key}': value for index, slots in state['state'].items()
+               for key, value in slots.items() if torch.is_tensor(value)}
+    return tensors, state['param_groups']
+
+
+def _restore_optimizer(optimizer, tensors, groups):
+    state = {}
+    for name, value in tensors.items():
+        if name.startswith('optim.'):
+            _, index, key = name.split('.', 2)
+            state.setdefault(int(index), {})[key] = value
+    optimizer.load_state_dict({'state': state, 'param_groups': groups})
+
+
+def _plot_curves(path, rows):
+    from pedmtl_ros.plotting import line_plot
+    epochs = [r['epoch'] for r in rows]
+    series = {'train loss': (epochs, [r['train_loss'] for r in rows]),
+              'val loss': (epochs, [r['val_loss'] for r in rows])}
+    line_plot(path, series, 'epoch', 'loss', 'training curves')
+
+
+def train(root, out_dir, config, init=None, resume=None, log=print):
+    """
+    Run a training.
+
+    :param root: a PIE-layout dataset root (real PIE or mini-PIE)
+    :param out_dir: the run directory
+    :param config: a :class:`TrainConfig`
+    :param init: a checkpoint to start from (required for ``auxiliary``: the detector)
+    :param resume: a run's ``last.safetensors`` to continue with the configuration stored
+        in it (``config`` is then ignored)
+    :param log: where progress lines go
+    :returns: ``{'best_val_loss', 'epochs_run', 'best'}`` (the best checkpoint's path)
+    :raises InputError: when the dataset lacks clips or annotations for a split
+    :raises ValueError: for ``auxiliary`` without ``init``
+    """
+    # --- setup ---------------------------------------------------------------------------
+    rank, world = int(os.environ.get('RANK', 0)), int(os.environ.get('WORLD_SIZE', 1))
+    device = torch.device(config.device if config.device == 'cpu' else
+                          f'cuda:{int(os.environ.get("LOCAL_RANK", 0))}')
+    if world > 1:
+        torch.distributed.init_process_group('nccl' if device.type == 'cuda' else 'gloo')
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    start_epoch, rows, best = 0, [], math.inf
+    if resume:
+        loaded = load_checkpoint(resume)
+        model = loaded['model']
+        config = TrainConfig(**loaded['extra']['train_config'])
+        start_epoch, rows = loaded['extra']['epoch'] + 1, loaded['extra']['history']
+        best = loaded['extra']['best_val_loss']
+    elif init:
+        model = load_checkpoint(init)['model']
+        if config.tap_layer is not None and model.config.tap_layer != config.tap_layer:
+            # the same detector, tapped elsewhere: a fresh head on the new layer's channels
+            tapped = MultitaskNet(replace(model.config, tap_layer=config.tap_layer))
+            tapped.detector.load_state_dict(model.detector.state_dict())
+            model = tapped
+    elif config.mode == 'auxiliary':
+        raise ValueError('auxiliary training freezes a trained detector: pass --init CK')
+    else:
+        model = MultitaskNet(preset(config.preset, tap_layer=config.tap_layer or 18))
+    model.to(device)
+    if config.mode == 'auxiliary':
+        model.freeze_detector()
+    dataset = pie.PieDataset(root)
+    cache = FrameCache(dataset, config.cache_dir or default_cache_dir(),
+                       model.detector.input_size, config.fps)
+    step, seq = frame_step(config.fps), model.config.seq_len
+    videos = {s: [video_targets(dataset, *sv) for sv in split_videos(dataset, s)]
+              for s in ('train', 'val')}
+    for split, found in videos.items():
+        if not found:
+            raise InputError(str(root), f'no {split} videos with clips and annotations')
+    if config.mode == 'detector':
+        samples = {s: detection_samples(videos[s], step) for s in videos}
+    else:
+        samples = {s: window_samples(dataset, videos[s], s, step, seq, balance_seed=config.seed)
+                   for s in videos}
+    for split in samples:
+        if not samples[split]:
+            kind = 'frames' if config.mode == 'detector' else 'windows'
+            raise InputError(str(root), f'no {split} {kind} to train on')
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    if resume:
+        groups = loaded['extra']['optimizer_groups']
+        _restore_optimizer(optimizer, loaded['tensors'], groups)
+    # the module each mode trains: the detector, the intention head, or both
+    net = {'detector': model.detector, 'auxiliary': model.intent, 'multitask': model}[config.mode]
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
+    use_amp = device.type == 'cuda'
+    anchors = model.detector.anchors
+
+    # --- tapped features of the frozen trunk, computed once (auxiliary) --------------------
+    taps = {}
+    if config.mode == 'auxiliary':
+        needed = sorted({(split, v, f - k * step) for split in samples
+                         for v, f, _, _ in samples[split] for k in range(seq)})
+        bar = Progress('tapping frozen trunk', len(needed))
+        with torch.no_grad():
+            for i in range(0, len(needed), 16):
+                chunk = needed[i:i + 16]
+                x = torch.stack([_image(cache, videos[split][v], f, False, 1.0)
+                                 for split, v, f in chunk]).to(device)
+                tap, _ = model.detector.trunk(x)
+                for key, t in zip(chunk, tap.half().cpu()):
+                    taps[key] = t
+                bar.update(len(chunk))
+        bar.close()
+
+    def batch_loss(batch, split, epoch_rng):
+        """Compute one batch's losses; augmentation only on train batches."""
+        flips = (epoch_rng.random(len(batch)) < 0.5) if split == 'train' else [False] * len(batch)
+        gains = epoch_rng.uniform(0.75, 1.25, len(batch)) if split == 'train' else \
+            [1.0] * len(batch)
+        vids = videos[split]
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
+            if config.mode == 'detector':
+                x = torch.stack([_image(cache, vids[v], f, fl, g)
+                                 for (v, f), fl, g in zip(batch, flips, gains)]).to(device)
+                targets = [_targets(vids[v], f, fl) for (v, f), fl in zip(batch, flips)]
+                parts = region_loss(net(x).float(),
+                                    [{k: t.to(device) for k, t in tg.items()} for tg in targets],
+                                    anchors)
+                return parts['total'], {'det': parts['total'].item()}
+            targets = [{k: t.to(device) for k, t in _targets(vids[v], f, False).items()}
+                       for v, f, _, _ in batch]
+            if config.mode == 'auxiliary':
+                window = torch.stack([torch.stack([taps[(split, v, f - k * step)]
+                                                   for k in range(seq - 1, -1, -1)])
+                                      for v, f, _, _ in batch]).to(device).float()
+                intent = net(window)
+                loss, _ = intention_loss(intent.float(), targets, anchors)
+                return loss, {'intent': loss.item()}
+            clips = torch.stack([torch.stack([_image(cache, vids[v], f - k * step, False, g)
+                                              for k in range(seq - 1, -1, -1)])
+                                 for (v, f, _, _), g in zip(batch, gains)]).to(device)
+            raw, intent = net(clips)
+            det = region_loss(raw.float(), targets, anchors)['total']
+            aux, _ = intention_loss(intent.float(), targets, anchors)
+            return det + config.intent_weight * aux, {'det': det.item(), 'intent': aux.item()}
+
+    @torch.no_grad()
+    def evaluate_split(split):
+        model.eval()
+        rng = np.random.default_rng(config.seed)
+        chosen = samples[split]
+        if config.val_samples and len(chosen) > config.val_samples:
+            chosen = [chosen[i] for i in sorted(rng.choice(len(chosen), config.val_samples,
+                                                           replace=False))]
+        total, count = 0.0, 0
+        for i in range(0, len(chosen), config.batch_size):
+            loss, _ = batch_loss(chosen[i:i + config.batch_size], split, rng)
+            total += loss.item() * len(chosen[i:i + config.batch_size])
+            count += len(chosen[i:i + config.batch_size])
+        return total / max(count, 1)
+
+    # --- the loop --------------------------------------------------------------------------
+    stale = 0
+    for epoch in range(start_epoch, config.epochs):
+        epoch_rng = np.random.default_rng([config.seed, epoch])
+        order = epoch_rng.permutation(len(samples['train']))
+        batches = [order[i:i + config.batch_size]
+                   for i in range(0, len(order), config.batch_size)]
+        if config.steps_per_epoch:
+            batches = batches[:config.steps_per_epoch]
+        batches = batches[rank::world]
+        model.train()
+        if config.mode == 'auxiliary':
+            model.freeze_detector()
+        bar = Progress(f'epoch {epoch + 1}/{config.epochs}', len(batches)) if rank == 0 else None
+        losses = []
+        for indices in batches:
+            loss, _ = batch_loss([samples['train'][i] for i in indices], 'train', epoch_rng)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 10.0)
+            optimizer.step()
+            losses.append(loss.item())
+            if bar:
+                bar.update()
+        if bar:
+            bar.close()
+        val_loss = evaluate_split('val')
+        row = {'epoch': epoch + 1, 'train_loss': float(np.mean(losses)), 'val_loss': val_loss,
+               'lr': config.lr}
+        rows.append(row)
+        improved = val_loss < best
+        best = min(best, val_loss)
+        stale = 0 if improved else stale + 1
+        if rank == 0:
+            tensors, groups = _optimizer_tensors(optimizer)
+            extra = {'train_config': asdict(config), 'epoch': epoch, 'history': rows,
+                     'best_val_loss': best, 'optimizer_groups': groups, 'mode': config.mode}
+            save_checkpoint(out_dir / 'last.safetensors', model, config.fps, extra, tensors)
+            if improved:
+                save_checkpoint(out_dir / 'best.safetensors', model, config.fps, extra)
+            with open(out_dir / 'metrics.csv', 'w', newline='') as handle:
+                writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+                writer.writeheader()
+                writer.writerows(rows)
+            _plot_curves(out_dir / 'curves.png', rows)
+            log(f'epoch {epoch + 1}: train loss {row["train_loss"]:.4f}, val loss '
+                f'{val_loss:.4f}{" (best)" if improved else ""}')
+        if stale >= config.patience:
+            if rank == 0:
+                log(f'early stop: no validation improvement in {config.patience} epochs')
+            break
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    (out_dir / 'run.json').write_text(json.dumps({'config': asdict(config), 'history': rows},
+                                                 indent=2))
+    return {'best_val_loss': best, 'epochs_run': len(rows), 'best': out_dir / 'best.safetensors'}

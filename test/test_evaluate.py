@@ -1,0 +1,71 @@
+"""Evaluation: protocol windows, honest metrics, JSON keys, layer sweep."""
+
+import json
+
+from conftest import tiny_config
+from pedmtl_ros.checkpoint import save_checkpoint
+from pedmtl_ros.cli import main
+from pedmtl_ros.data import pie
+from pedmtl_ros.data.frames import frame_step
+from pedmtl_ros.data.synthetic import generate, SynthConfig
+from pedmtl_ros.evaluate import evaluate, format_result, parse_layers
+from pedmtl_ros.model.multitask import MultitaskNet
+import pytest
+import torch
+
+
+@pytest.fixture(scope='module')
+def setup(tmp_path_factory):
+    base = tmp_path_factory.mktemp('eval')
+    root = base / 'mini'
+    generate(root, SynthConfig(videos=3, seconds=4.0, width=192, height=128, seed=21,
+                               sets=('set03', 'set01', 'set05'), pedestrians=(4, 6)))
+    torch.manual_seed(0)
+    checkpoints = {}
+    for layer in (4, 5):
+        path = base / f'tiny_L{layer}.safetensors'
+        save_checkpoint(path, MultitaskNet(tiny_config(tap_layer=layer)), fps=10.0)
+        checkpoints[layer] = path
+    return root, checkpoints, base / 'cache'
+
+
+def test_evaluate_trivial_baseline_is_positive_rate(setup):
+    root, checkpoints, cache = setup
+    result = evaluate(root, checkpoints[4], cache_dir=cache, progress=False)
+    tracks = pie.PieDataset(root).intention_tracks('test')
+    step, seq = frame_step(10.0), 4
+    labels = [t.label for t in tracks
+              for _ in [f for f in t.frames.tolist() if f % step == 0][seq - 1:]]
+    row = result['rows']['all peds']
+    assert row['count'] == len(labels) > 0
+    assert result['trivial_accuracy'] == pytest.approx(sum(labels) / len(labels))
+    assert row['trivial_accuracy'] == row['positive_rate']
+    for key in ('accuracy', 'f1', 'auc', 'balanced_accuracy', 'trivial_accuracy', 'trivial_f1',
+                'rows', 'map50'):
+        assert key in result
+    assert set(result['rows']) == {'all peds', 'peds > 120 px'}
+    assert set(result['map50']) == {'pedestrian', 'crosswalk', 'vehicle', 'traffic_light',
+                                    'mean'}
+    assert result['rows']['peds > 120 px']['count'] <= row['count']
+    text = format_result(result)
+    assert 'always-cross acc' in text and 'AUC' in text
+
+
+def test_eval_cli_json_and_layer_sweep(setup, capsys, tmp_path):
+    root, checkpoints, cache = setup
+    pattern = str(checkpoints[4]).replace('L4', 'L{layer}')
+    code = main(['eval', str(root), '--checkpoint', pattern, '--layer', '4..5', '--json',
+                 '--cache', str(cache), '--out', str(tmp_path)])
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    assert [r['tap_layer'] for r in data['layers']] == [4, 5]
+    assert (tmp_path / 'layer4_roc.png').is_file() and (tmp_path / 'layer5_eval.json').is_file()
+    code = main(['eval', str(root), '--checkpoint', str(checkpoints[4]), '--layer', '5',
+                 '--cache', str(cache)])
+    assert code == 2 and 'taps conv 4, not 5' in capsys.readouterr().err
+
+
+def test_parse_layers():
+    assert parse_layers('17..20') == [17, 18, 19, 20] and parse_layers('18') == [18]
+    with pytest.raises(ValueError, match='N or A..B'):
+        parse_layers('17-20')

@@ -1,0 +1,58 @@
+"""Training samples: frame cache, targets, protocol windows at the training rate."""
+
+import numpy as np
+from pedmtl_ros.data import pie
+from pedmtl_ros.data.frames import (detection_samples, frame_step, FrameCache, split_videos,
+                                    video_targets, window_samples)
+from pedmtl_ros.data.synthetic import generate, SynthConfig
+import pytest
+
+
+@pytest.fixture(scope='module')
+def mini(tmp_path_factory):
+    root = tmp_path_factory.mktemp('frames') / 'mini'
+    generate(root, SynthConfig(videos=2, seconds=3.0, width=192, height=128, seed=2,
+                               sets=('set01', 'set03')))
+    return pie.PieDataset(root)
+
+
+def test_frame_step_divides_pie_rate():
+    assert frame_step(30) == 1 and frame_step(10) == 3
+    with pytest.raises(ValueError, match='must divide'):
+        frame_step(8)
+
+
+def test_frame_cache_samples_and_resizes(mini, tmp_path):
+    cache = FrameCache(mini, tmp_path, (64, 96), fps=10)
+    frames = cache.frames('set01', 'video_0001')
+    assert frames.shape == (30, 64, 96, 3) and frames.dtype == np.uint8
+    assert np.array_equal(cache.frame('set01', 'video_0001', 6), frames[2])
+    with pytest.raises(ValueError, match='not a sampled frame'):
+        cache.frame('set01', 'video_0001', 7)
+    again = FrameCache(mini, tmp_path, (64, 96), fps=10).frames('set01', 'video_0001')
+    assert np.array_equal(again, frames) and len(list(tmp_path.glob('*.npy'))) == 1
+
+
+def test_video_targets_normalised_with_intent(mini):
+    targets = video_targets(mini, 'set01', 'video_0001')
+    attributes = mini.attributes('set01', 'video_0001')
+    frame = max(targets.boxes, key=lambda f: len(targets.boxes[f]))
+    boxes = targets.boxes[frame]
+    assert boxes.min() >= 0 and boxes.max() <= 1
+    for cls, label, ped_id in zip(targets.labels[frame], targets.intent[frame],
+                                  targets.ped_ids[frame]):
+        if cls == 0 and ped_id in attributes:
+            assert label == int(attributes[ped_id].intends_to_cross)
+        else:
+            assert label == -1
+
+
+def test_window_samples_follow_protocol_counts(mini):
+    targets = [video_targets(mini, *sv) for sv in split_videos(mini, 'test')]
+    windows = window_samples(mini, targets, 'test', step=3, seq_len=4)
+    tracks = mini.intention_tracks('test')
+    want = sum(pie.window_count(len([f for f in t.frames if f % 3 == 0]), 1, 4) for t in tracks)
+    assert len(windows) == want
+    assert all(f % 3 == 0 and f - 9 >= 0 for _, f, _, _ in windows)
+    frames = detection_samples(targets, 3)
+    assert frames and all(f % 3 == 0 for _, f in frames)

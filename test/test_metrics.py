@@ -1,0 +1,57 @@
+"""Metric functions against hand-computed cases."""
+
+import math
+
+import numpy as np
+from pedmtl_ros.metrics import (auc, average_precision, binary_metrics, match_detections,
+                                roc_curve)
+import pytest
+
+
+def test_binary_metrics_hand_computed():
+    labels = [1, 1, 1, 1, 0, 0]
+    scores = [0.9, 0.8, 0.3, 0.6, 0.7, 0.1]
+    m = binary_metrics(labels, scores)
+    # predictions 1,1,0,1,1,0: tp 3, fn 1, fp 1, tn 1
+    assert m['accuracy'] == pytest.approx(4 / 6)
+    assert m['precision'] == pytest.approx(3 / 4)
+    assert m['recall_cross'] == pytest.approx(3 / 4)
+    assert m['recall_not_cross'] == pytest.approx(1 / 2)
+    assert m['f1'] == pytest.approx(2 * 3 / (2 * 3 + 1 + 1))
+    assert m['balanced_accuracy'] == pytest.approx((3 / 4 + 1 / 2) / 2)
+    # AUC: of 8 (pos, neg) pairs, the positive scores higher in 6
+    assert m['auc'] == pytest.approx(6 / 8)
+    assert m['trivial_accuracy'] == pytest.approx(4 / 6)
+    assert m['trivial_f1'] == pytest.approx(2 * (4 / 6) / (1 + 4 / 6))
+
+
+def test_trivial_baseline_equals_always_cross_predictions():
+    labels = np.array([1] * 82 + [0] * 18)
+    scores = np.random.default_rng(0).random(100)
+    always = binary_metrics(labels, np.ones(100))
+    m = binary_metrics(labels, scores)
+    assert m['trivial_accuracy'] == always['accuracy'] == 0.82
+    assert m['trivial_f1'] == pytest.approx(always['f1'])
+    assert always['balanced_accuracy'] == 0.5
+
+
+def test_auc_ties_and_degenerate():
+    assert auc([1, 0], [0.5, 0.5]) == pytest.approx(0.5)
+    assert auc([1, 0, 1], [0.9, 0.1, 0.8]) == 1.0
+    assert math.isnan(auc([1, 1], [0.2, 0.3]))
+    fpr, tpr = roc_curve([1, 0], [0.6, 0.4])
+    assert fpr.tolist() == [0.0, 0.0, 1.0] and tpr.tolist() == [0.0, 1.0, 1.0]
+
+
+def test_average_precision_hand_computed():
+    # ranked hits 1, 0, 1 with 3 truths: precision 1, 1/2, 2/3 at recall 1/3, 1/3, 2/3
+    ap = average_precision([0.9, 0.8, 0.7], [1, 0, 1], 3)
+    assert ap == pytest.approx(1 / 3 * 1.0 + 1 / 3 * (2 / 3))
+    assert average_precision([0.5], [1], 1) == 1.0
+    assert math.isnan(average_precision([], [], 0))
+
+
+def test_match_detections_one_truth_once():
+    truth = [[0, 0, 10, 10]]
+    dets = [[0, 0, 10, 10], [1, 1, 10, 10], [50, 50, 60, 60]]
+    assert match_detections(dets, [0.9, 0.95, 0.5], truth).tolist() == [0, 1, 0]

@@ -1,0 +1,103 @@
+"""Training: each mode learns on a tiny synthetic set; checkpoints reload; resume repeats."""
+
+from conftest import tiny_config
+from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
+from pedmtl_ros.data.synthetic import generate, SynthConfig
+from pedmtl_ros.model.multitask import MultitaskNet
+from pedmtl_ros.train import train, TrainConfig
+import pytest
+import torch
+
+
+@pytest.fixture(scope='module')
+def tiny_set(tmp_path_factory):
+    base = tmp_path_factory.mktemp('train')
+    root = base / 'mini'
+    generate(root, SynthConfig(videos=6, seconds=4.0, width=192, height=128, seed=11,
+                               pedestrians=(4, 6)))
+    torch.manual_seed(0)
+    init = base / 'tiny.safetensors'
+    save_checkpoint(init, MultitaskNet(tiny_config()), fps=10.0)
+    return root, init, base / 'cache'
+
+
+def _run(tiny_set, tmp_path, name, **overrides):
+    root, init, cache = tiny_set
+    values = {'mode': 'detector', 'epochs': 4, 'batch_size': 4, 'lr': 3e-3,
+              'steps_per_epoch': 6, 'val_samples': 8, 'cache_dir': str(cache), 'patience': 10}
+    values.update(overrides)
+    logs = []
+    result = train(root, tmp_path / name, TrainConfig(**values), init=str(init),
+                   log=logs.append)
+    return result, load_checkpoint(tmp_path / name / 'last.safetensors'), logs
+
+
+@pytest.mark.parametrize('mode', ['detector', 'auxiliary', 'multitask'])
+def test_train_loss_falls(tiny_set, tmp_path, mode):
+    overrides = {'mode': mode}
+    if mode == 'multitask':
+        overrides.update(epochs=3, batch_size=2, steps_per_epoch=4, val_samples=4)
+    result, last, logs = _run(tiny_set, tmp_path, mode, **overrides)
+    history = last['extra']['history']
+    assert history[-1]['train_loss'] < history[0]['train_loss']
+    assert result['epochs_run'] == len(history) == len(logs) - 0
+    for name in ('best.safetensors', 'last.safetensors', 'metrics.csv', 'curves.png',
+                 'run.json'):
+        assert (tmp_path / mode / name).is_file()
+
+
+def test_train_auxiliary_keeps_detector_frozen(tiny_set, tmp_path):
+    _, init, _ = tiny_set
+    _, last, _ = _run(tiny_set, tmp_path, 'aux', mode='auxiliary', epochs=2)
+    before = load_checkpoint(init)['model'].state_dict()
+    after = last['model'].state_dict()
+    for key in before:
+        if key.startswith('detector.'):
+            assert torch.equal(before[key], after[key]), key
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith('intent.'))
+
+
+def test_train_checkpoint_reloads_identically(tiny_set, tmp_path):
+    _run(tiny_set, tmp_path, 'ck', epochs=1)
+    a = load_checkpoint(tmp_path / 'ck' / 'last.safetensors')['model']
+    b = load_checkpoint(tmp_path / 'ck' / 'last.safetensors')['model']
+    clips = torch.rand(1, 4, 3, 64, 96)
+    with torch.no_grad():
+        for x, y in zip(a(clips), b(clips)):
+            assert torch.equal(x, y)
+
+
+def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path):
+    _, full, _ = _run(tiny_set, tmp_path, 'full', epochs=3)
+
+    def killed_after_epoch_2(line):
+        if line.startswith('epoch 2:'):
+            raise KeyboardInterrupt  # as if the run died during epoch 3
+
+    root, init, cache = tiny_set
+    config = TrainConfig(mode='detector', epochs=3, batch_size=4, lr=3e-3, steps_per_epoch=6,
+                         val_samples=8, cache_dir=str(cache), patience=10)
+    with pytest.raises(KeyboardInterrupt):
+        train(root, tmp_path / 'part', config, init=str(init), log=killed_after_epoch_2)
+    assert load_checkpoint(tmp_path / 'part' / 'last.safetensors')['extra']['epoch'] == 1
+    train(root, tmp_path / 'part', TrainConfig(mode='detector'),
+          resume=str(tmp_path / 'part' / 'last.safetensors'), log=lambda _: None)
+    resumed = load_checkpoint(tmp_path / 'part' / 'last.safetensors')
+    assert resumed['extra']['epoch'] == full['extra']['epoch'] == 2
+    assert resumed['extra']['history'] == full['extra']['history']
+    for key, value in full['model'].state_dict().items():
+        torch.testing.assert_close(resumed['model'].state_dict()[key], value, rtol=0, atol=0,
+                                   msg=key)
+
+
+def test_train_auxiliary_needs_init(tiny_set, tmp_path):
+    root, _, _ = tiny_set
+    with pytest.raises(ValueError, match='pass --init'):
+        train(root, tmp_path / 'x', TrainConfig(mode='auxiliary'))
+
+
+def test_train_config_validates():
+    with pytest.raises(ValueError, match='mode must be one of'):
+        TrainConfig(mode='sequential')
+    with pytest.raises(ValueError, match='fps must divide'):
+        TrainConfig(mode='detector', fps=7.0)
