@@ -12,6 +12,9 @@ SOURCES := $(shell find pedmtl_ros config resource -type f -not -name '*.pyc' 2>
 export AMENT_PREFIX_PATH := $(CURDIR)/install/pedmtl_ros:$(CURDIR)/$(VENV)
 export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
 export PYTHONUNBUFFERED := 1
+# run the colcon-installed copy, as `ros2 run` would
+INSTALLED := PYTHONPATH=$(CURDIR)/install/pedmtl_ros/lib/python3.11/site-packages \
+	$(CURDIR)/install/pedmtl_ros/lib/pedmtl_ros
 
 .PHONY: install test demo bench lint clean
 
@@ -32,8 +35,7 @@ test: install
 	$(PY) -m pytest -q test
 
 demo: install
-	$(PY) -m pedmtl_ros.cli arch --config paper
-	$(PY) -m pedmtl_ros.cli arch --config edge
+	$(INSTALLED)/pedmtl demo bags/pedmtl_demo --out out
 
 bench: install
 	@echo 'pedmtl bench lands with the benchmarks issue; nothing to run yet'

@@ -246,6 +246,19 @@ def cmd_eval(args):
     return 0
 
 
+def cmd_demo(args):
+    """
+    Run ``pedmtl demo``: detector_node on the demo bag, a planner subscriber, a summary.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.ros.demo import format_summary, run_demo
+    summary = run_demo(args.bag, args.out, args.checkpoint, args.rate, args.quiet)
+    print(format_summary(summary))
+    return 0 if summary['frames_out'] else 1
+
+
 def build_parser():
     """
     Build the argument parser.
@@ -332,6 +345,14 @@ def build_parser():
     evaluation.add_argument('--device', default='cpu')
     evaluation.add_argument('--cache', help='frame cache directory (~/.cache/pedmtl_ros)')
     evaluation.set_defaults(func=cmd_eval)
+
+    demo = verbs.add_parser('demo', help='detector_node on a bag, with a planner and a summary')
+    demo.add_argument('bag', nargs='?', default='bags/pedmtl_demo', help='the bag directory')
+    demo.add_argument('--out', default='out', help='where the annotated video goes (out/)')
+    demo.add_argument('--checkpoint', help='default: the shipped demo weights')
+    demo.add_argument('--rate', type=float, default=1.0, help='playback speed (1.0)')
+    demo.add_argument('--quiet', action='store_true', help='print only the summary')
+    demo.set_defaults(func=cmd_demo)
 
     play = verbs.add_parser('play', help='publish a bag through rclpy with its timing')
     play.add_argument('bag', help='the bag directory')

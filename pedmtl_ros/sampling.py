@@ -38,6 +38,21 @@ class FrameSampler:
         self.last_seen = None
         self.size = None
 
+    def due(self, stamp):
+        """
+        Tell, without changing state, whether a frame would be taken or reset the window.
+
+        The node's callback uses it to leave frames the rate skips out of the worker's queue,
+        so that only frames the worker could not take count as dropped.
+
+        :param stamp: the header stamp in seconds
+        :returns: ``False`` only when :meth:`decide` would return :data:`SKIP` (ignoring a
+            resolution change, which :meth:`decide` still catches)
+        """
+        if self.last_taken is None or self.last_seen is None or stamp < self.last_seen:
+            return True
+        return stamp - self.last_taken >= (1.0 - self.tolerance) * self.period
+
     def decide(self, stamp, size):
         """
         Classify one frame.

@@ -34,3 +34,12 @@ def test_sampler_resets_on_backwards_stamp_gap_and_resolution():
 def test_sampler_rejects_bad_rate():
     with pytest.raises(ValueError, match='fps > 0'):
         FrameSampler(0.0)
+
+
+def test_sampler_due_matches_decide_without_changing_state():
+    sampler = FrameSampler(10.0)
+    stamps = [0.0, 0.033, 0.066, 0.1, 0.133, 0.2, 0.05, 0.09]
+    for stamp in stamps:
+        due = sampler.due(stamp)
+        assert due == sampler.due(stamp)  # no state change
+        assert due == (sampler.decide(stamp, (1, 1))[0] != SKIP)

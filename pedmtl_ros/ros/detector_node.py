@@ -185,7 +185,10 @@ class DetectorNode(Node):
         :param msg: ``sensor_msgs/Image`` or ``sensor_msgs/CompressedImage``
         """
         self.stats['last_input'] = time.monotonic()
-        self.slot.put(msg)
+        if self.sampler.due(conversions.stamp_to_seconds(msg.header.stamp)):
+            self.slot.put(msg)
+        else:
+            self.stats['skipped'] += 1
 
     def on_camera_info(self, msg):
         """

@@ -1,0 +1,226 @@
+"""
+``pedmtl demo``: the product end to end on the shipped bag.
+
+It starts ``detector_node`` from the colcon install, plays the bag in this process (so it
+knows when each image went out), runs a planner-style subscriber that prints every
+pedestrian's track id, box, ``p_cross`` and intent, and ends with a summary against the bag's
+``/pie/ground_truth``. The annotated stream is written to ``OUT/demo_annotated.mp4``.
+"""
+
+import json
+import math
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import cv2
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
+from pedmtl_ros.data.bags import read_bag, table_from_cloud, TRUTH_TOPIC
+from pedmtl_ros.errors import InputError
+from pedmtl_ros.ros.conversions import cloud_to_table, image_to_rgb, stamp_to_seconds
+from pedmtl_ros.ros.player import message_class
+from pedmtl_ros.tracking import count_id_switches, iou_matrix
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image, PointCloud2
+
+
+def _node_command():
+    here = Path(sys.argv[0]).resolve().parent
+    candidate = here / 'detector_node'
+    if candidate.is_file():
+        return [str(candidate)]
+    return [sys.executable, '-m', 'pedmtl_ros.ros.detector_node']
+
+
+def _row_text(row):
+    p_cross = '?' if math.isnan(row['p_cross']) else f'{row["p_cross"]:.2f}'
+    intent = {255: 'unknown', 1: 'cross'}.get(int(row['intent']), 'stay')
+    return (f'#{row["track_id"]} [{row["u_min"]:.0f},{row["v_min"]:.0f},{row["u_max"]:.0f},'
+            f'{row["v_max"]:.0f}] p_cross={p_cross} intent={intent}')
+
+
+def _percentile(values, q):
+    return float(np.percentile(values, q)) if values else math.nan
+
+
+def summarize(outputs, truth, sent, diagnostics):
+    """
+    Score the node's outputs against the bag's ground truth.
+
+    :param outputs: ``{stamp: (table, receive_wall_time)}``
+    :param truth: ``{stamp: table}`` from ``/pie/ground_truth``
+    :param sent: ``{stamp: publish_wall_time}`` of the images
+    :param diagnostics: the last ``{key: value}`` of the node's diagnostics
+    :returns: a JSON-ready dict
+    """
+    detections = matched = correct = known = 0
+    id_pairs = []
+    latencies = []
+    for stamp, (table, received) in sorted(outputs.items()):
+        if stamp in sent:
+            latencies.append((received - sent[stamp]) * 1e3)
+        detections += len(table)
+        gt = truth.get(stamp)
+        if gt is None or not len(table) or not len(gt):
+            id_pairs.append([])
+            continue
+        iou = iou_matrix(np.stack([table[k] for k in ('u_min', 'v_min', 'u_max', 'v_max')], 1),
+                         np.stack([gt[k] for k in ('u_min', 'v_min', 'u_max', 'v_max')], 1))
+        pairs = []
+        used = set()
+        for d in np.argsort(-iou.max(axis=1)):
+            g = int(np.argmax(iou[d]))
+            if iou[d, g] < 0.5 or g in used:
+                continue
+            used.add(g)
+            matched += 1
+            pairs.append((int(gt['track_id'][g]), int(table['track_id'][d])))
+            if table['intent'][d] != 255 and gt['intent'][g] != 255:
+                known += 1
+                correct += int(table['intent'][d] == gt['intent'][g])
+        id_pairs.append(pairs)
+    gt_boxes = sum(len(truth[s]) for s in outputs if s in truth)
+    return {
+        'frames_sent': len(sent), 'frames_out': len(outputs), 'detections': detections,
+        'matched_to_truth': matched, 'truth_boxes_in_output_frames': gt_boxes,
+        'recall_at_iou50': matched / gt_boxes if gt_boxes else math.nan,
+        'intention_scored': known,
+        'intention_accuracy': correct / known if known else math.nan,
+        'id_switches': count_id_switches(id_pairs),
+        'latency_ms_p50': _percentile(latencies, 50), 'latency_ms_p95': _percentile(latencies, 95),
+        'node_dropped': diagnostics.get('dropped'), 'node_skipped_by_rate':
+            diagnostics.get('skipped_by_rate'), 'node_processing_ms':
+            diagnostics.get('processing_ms')}
+
+
+def run_demo(bag, out_dir, checkpoint=None, rate=1.0, quiet=False, startup_s=90.0):
+    """
+    Run the demo.
+
+    :param bag: the bag directory
+    :param out_dir: where the annotated video and ``demo_summary.json`` go
+    :param checkpoint: the node's checkpoint (default: the shipped demo weights)
+    :param rate: playback speed
+    :param quiet: print only the summary
+    :param startup_s: seconds to wait for the node
+    :returns: the summary dict
+    :raises InputError: when the bag is unreadable or the node does not start
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    messages = read_bag(bag)
+    if not messages:
+        raise InputError(str(bag), 'the bag holds no messages')
+    from rosbags.rosbag2 import Reader
+    with Reader(bag) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        raw = [(c.topic, t, bytes(d)) for c, t, d in reader.messages()]
+    truth = {}
+    for topic, _, msg in messages:
+        if topic == TRUTH_TOPIC:
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            truth[round(stamp, 6)] = table_from_cloud(msg)
+    image_topic = next(t for t in types if t.startswith('/camera/image_raw'))
+    compressed = image_topic.endswith('/compressed')
+    domain = int(os.environ.get('ROS_DOMAIN_ID', '0'))
+    params = ['-p', f'transport:={"compressed" if compressed else "raw"}',
+              '-p', 'reliability:=reliable']
+    if checkpoint:
+        params += ['-p', f'checkpoint:={checkpoint}']
+    node = subprocess.Popen(_node_command() + ['--ros-args'] + params,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    node_log = []
+    threading.Thread(target=lambda: node_log.extend(node.stdout), daemon=True).start()
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    demo = rclpy.create_node('pedmtl_demo_planner', context=context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(demo)
+    outputs, frames, diagnostics = {}, [], {}
+
+    def on_intent(msg):
+        stamp = round(stamp_to_seconds(msg.header.stamp), 6)
+        table = cloud_to_table(msg)
+        outputs[stamp] = (table, time.monotonic())
+        if not quiet:
+            rows = ', '.join(_row_text(r) for r in table)
+            print(f't={stamp:6.3f}s {len(table)} pedestrians' + (f': {rows}' if rows else ''))
+
+    def on_diagnostics(msg):
+        for status in msg.status:
+            if status.name.startswith('pedmtl_ros'):
+                diagnostics.update({kv.key: kv.value for kv in status.values})
+
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    demo.create_subscription(PointCloud2, '/pedestrians/intent', on_intent, qos)
+    demo.create_subscription(Image, '/pedestrians/image_annotated',
+                             lambda m: frames.append(image_to_rgb(m)), 10)
+    demo.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
+    publishers = {topic: demo.create_publisher(message_class(kind), topic, qos)
+                  for topic, kind in types.items() if topic != TRUTH_TOPIC}
+    sent = {}
+    try:
+        deadline = time.monotonic() + startup_s
+        image_pub = publishers[image_topic]
+        while image_pub.get_subscription_count() == 0 or \
+                demo.count_publishers('/pedestrians/intent') == 0:
+            if node.poll() is not None or time.monotonic() > deadline:
+                raise InputError('detector_node', 'did not start: ' +
+                                 (''.join(node_log).strip().splitlines() or ['no output'])[-1])
+            executor.spin_once(timeout_sec=0.05)
+        executor.spin_once(timeout_sec=0.5)
+        start = time.monotonic()
+        first = raw[0][1]
+        for topic, timestamp, data in raw:
+            if topic == TRUTH_TOPIC:
+                continue
+            due = start + (timestamp - first) / 1e9 / rate
+            while time.monotonic() < due:
+                executor.spin_once(timeout_sec=max(0.0, min(0.005, due - time.monotonic())))
+            publishers[topic].publish(data)
+            if topic == image_topic:
+                sent[round(timestamp / 1e9, 6)] = time.monotonic()
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        if node.poll() is None:
+            node.send_signal(signal.SIGTERM)
+            try:
+                node.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                node.kill()
+        executor.shutdown()
+        demo.destroy_node()
+        rclpy.shutdown(context=context)
+    summary = summarize(outputs, truth, sent, diagnostics)
+    summary['node_exit_code'] = node.returncode
+    if frames:
+        path = out_dir / 'demo_annotated.mp4'
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*'mp4v'), 10.0,
+                                 frames[0].shape[1::-1])
+        for rgb in frames:
+            writer.write(np.ascontiguousarray(rgb[..., ::-1]))
+        writer.release()
+        cv2.imwrite(str(out_dir / 'demo_frame.png'), frames[len(frames) // 2][..., ::-1])
+        summary['annotated_video'] = str(path)
+    (out_dir / 'demo_summary.json').write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def format_summary(summary):
+    """
+    Render the demo summary.
+
+    :param summary: the dict of :func:`summarize`
+    :returns: a multi-line string
+    """
+    def fmt(value):
+        return f'{value:.3f}' if isinstance(value, float) else str(value)
+    return '\n'.join(['demo summary'] + [f'  {k}: {fmt(v)}' for k, v in summary.items()])

@@ -1,0 +1,48 @@
+"""`pedmtl demo`: node + player + planner subscriber + summary, on a small generated bag."""
+
+import json
+import os
+
+from conftest import tiny_config
+from pedmtl_ros.checkpoint import save_checkpoint
+from pedmtl_ros.data.bags import make_pie_bag
+from pedmtl_ros.data.synthetic import generate, SynthConfig
+from pedmtl_ros.model.multitask import MultitaskNet
+from pedmtl_ros.ros.demo import run_demo, summarize
+from pedmtl_ros.schema import intent_table
+import pytest
+import torch
+
+
+def test_demo_runs_node_and_scores_against_truth(tmp_path, monkeypatch):
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(60 + os.getpid() % 30))
+    root = tmp_path / 'mini'
+    generate(root, SynthConfig(videos=1, seconds=2.0, width=640, height=360, seed=8,
+                               sets=('set03',)))
+    bag = tmp_path / 'bag'
+    make_pie_bag(root, bag, compressed=True, progress=False)
+    torch.manual_seed(0)
+    checkpoint = tmp_path / 'tiny.safetensors'
+    save_checkpoint(checkpoint, MultitaskNet(tiny_config()), fps=10.0)
+    summary = run_demo(bag, tmp_path / 'out', checkpoint, quiet=True)
+    assert summary['node_exit_code'] == 0
+    assert summary['frames_sent'] == 60
+    assert 10 <= summary['frames_out'] <= 21  # sampled at the checkpoint's 10 fps
+    saved = json.loads((tmp_path / 'out' / 'demo_summary.json').read_text())
+    assert saved['frames_out'] == summary['frames_out']
+
+
+def test_demo_summarize_counts_matches_and_intention():
+    truth = intent_table(2)
+    truth['u_min'], truth['v_min'], truth['u_max'], truth['v_max'] = [0, 50], [0, 0], [10, 60], \
+        [30, 30]
+    truth['track_id'], truth['intent'] = [1, 2], [1, 0]
+    out = intent_table(2)
+    out['u_min'], out['v_min'], out['u_max'], out['v_max'] = [0, 100], [0, 0], [10, 110], \
+        [30, 30]
+    out['track_id'], out['intent'] = [7, 8], [1, 1]
+    summary = summarize({0.0: (out, 1.05)}, {0.0: truth}, {0.0: 1.0}, {'dropped': '3'})
+    assert summary['matched_to_truth'] == 1 and summary['detections'] == 2
+    assert summary['intention_accuracy'] == 1.0 and summary['recall_at_iou50'] == 0.5
+    assert summary['latency_ms_p50'] == pytest.approx(50.0)
+    assert summary['node_dropped'] == '3'
