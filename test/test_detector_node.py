@@ -224,3 +224,37 @@ def test_detector_node_diagnostics_report_stale_input(run):
     assert {'processing_ms', 'pipeline_latency_ms', 'dropped', 'buffer_fill'} <= set(values)
     assert int(values['processed']) >= 2 and values['window_resets'] != '0'
     assert not math.isnan(float(values['processing_ms']))
+
+
+def test_detector_yaml_matches_declared_defaults():
+    import yaml
+    from ros_harness import REPO
+    data = yaml.safe_load((REPO / 'config' / 'detector.yaml').read_text())
+    values = data['/**']['ros__parameters']
+    assert values == {name: default for name, (default, _, _) in PARAMETERS.items()}
+
+
+def test_detector_node_with_real_player_loop(run, tmp_path):
+    import subprocess
+    from pedmtl_ros.data.bags import write_frames_bag
+    from ros_harness import INSTALL, ros_env
+    bag = tmp_path / 'loop_bag'
+    write_frames_bag(bag, [_image(i, (360, 640)) for i in range(15)], progress=False)
+    _, harness, log = run()
+    command = [str(INSTALL / 'lib' / 'pedmtl_ros' / 'pedmtl'), 'play', str(bag), '--loop']
+    player = subprocess.Popen(command, env=ros_env(_domain[0]), stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+    try:
+        # 15 frames at 30 Hz, sampled at 10 fps: 5 per pass; wait for two loops
+        assert harness.wait_for(lambda: len(harness.clouds) >= 11, 30), log.read_text()
+    finally:
+        player.send_signal(signal.SIGINT)
+        player.wait(timeout=20)
+    stamps = [stamp_to_seconds(c.header.stamp) for c in harness.clouds]
+    bag_stamps = {round(i / 30, 6) for i in range(15)}
+    assert {round(s, 6) for s in stamps} <= bag_stamps
+    back = [i for i in range(1, len(stamps)) if stamps[i] < stamps[i - 1]]
+    assert back, stamps
+    for i in back:
+        assert (cloud_to_table(harness.clouds[i])['intent'] == 255).all()
+    assert 'window reset: stamp went back' in log.read_text()

@@ -1,0 +1,43 @@
+# detector_node parameters and their defaults (the node declares the same, with
+# descriptions and ranges). Use: ros2 run pedmtl_ros detector_node --ros-args
+#   --params-file install/pedmtl_ros/share/pedmtl_ros/config/detector.yaml
+/**:
+  ros__parameters:
+    # safetensors checkpoint; empty = the shipped demo weights
+    checkpoint: ''
+    # torch device: cpu or cuda
+    device: 'cpu'
+    # camera image topic (compressed adds /compressed)
+    input_topic: '/camera/image_raw'
+    # raw = sensor_msgs/Image, compressed = sensor_msgs/CompressedImage
+    transport: 'raw'
+    # sensor_msgs/CameraInfo for intrinsics; empty = use the fx/fy/cx/cy parameters
+    camera_info_topic: '/camera/camera_info'
+    # input QoS reliability (depth 1)
+    reliability: 'best_effort'
+    # minimum detection score
+    conf_threshold: 0.25
+    # NMS IoU threshold (1.0 disables suppression)
+    nms_threshold: 0.45
+    # p_cross at or above which intent is crossing
+    intent_threshold: 0.5
+    # camera height above the ground in metres
+    camera_height: 1.27
+    # camera pitch in degrees, negative = down (PIE)
+    camera_pitch: -10.0
+    # focal length x in pixels at 1920x1080 (without CameraInfo)
+    fx: 1004.8374471951423
+    # focal length y in pixels at 1920x1080
+    fy: 1004.3912782107128
+    # principal point x in pixels at 1920x1080
+    cx: 960.1025514993675
+    # principal point y in pixels at 1920x1080
+    cy: 573.5538287373604
+    # frames per second sampled by stamp; 0 = the training rate of the checkpoint (other rates change what the window means)
+    processing_rate: 0.0
+    # largest accepted image width or height
+    max_image_side: 8192
+    # seconds between repeated warnings of one kind
+    warn_throttle_s: 5.0
+    # seconds without input before diagnostics report stale input
+    stale_after_s: 1.0
