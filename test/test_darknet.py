@@ -3,7 +3,8 @@
 from conftest import DARKNET_CFGS, randomize_bn, shared_file, TINY_CFG
 import numpy as np
 from pedmtl_ros.errors import ConfigError
-from pedmtl_ros.model.darknet import Darknet, darknet_reorg, DarknetBatchNorm, MaxPoolLayer
+from pedmtl_ros.model.darknet import (BN_MOMENTUM, Darknet, darknet_reorg, DarknetBatchNorm,
+                                      MaxPoolLayer)
 from pedmtl_ros.model.darknet_cfg import parse_cfg_text, read_cfg
 from pedmtl_ros.model.darknet_weights import count_floats
 import pytest
@@ -104,8 +105,9 @@ def test_batchnorm_train_updates_rolling_statistics():
     bn(x)
     batch_mean = x.mean(dim=(0, 2, 3))
     batch_var = x.var(dim=(0, 2, 3), unbiased=True)
-    torch.testing.assert_close(bn.running_mean, 0.01 * batch_mean)
-    torch.testing.assert_close(bn.running_var, 0.99 + 0.01 * batch_var)
+    m = BN_MOMENTUM
+    torch.testing.assert_close(bn.running_mean, m * batch_mean)
+    torch.testing.assert_close(bn.running_var, (1 - m) + m * batch_var)
 
 
 def test_darknet_paper_cfg_shapes():

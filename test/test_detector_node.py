@@ -258,3 +258,14 @@ def test_detector_node_with_real_player_loop(run, tmp_path):
     for i in back:
         assert (cloud_to_table(harness.clouds[i])['intent'] == 255).all()
     assert 'window reset: stamp went back' in log.read_text()
+
+
+def test_readme_parameter_table_matches_declared():
+    import re
+    from ros_harness import REPO
+    text = (REPO / 'README.md').read_text()
+    table = text[text.index('### Parameters'):text.index('### `/pedestrians/intent`')]
+    rows = re.findall(r'^\| `(\w+)` \| `([^`]*)` \| [^|]* \| ([^|]*) \|$', table, re.M)
+    assert [r[0] for r in rows] == list(PARAMETERS)
+    for name, default, description in rows:
+        assert description.strip() == PARAMETERS[name][1]

@@ -2,7 +2,7 @@
 Build a Darknet network from cfg sections, reproducing Darknet's layer semantics.
 
 Darknet conventions kept here: leaky ReLU slope 0.1; batch norm as
-``(x - mean) / (sqrt(var) + 1e-6)`` with rolling statistics at momentum 0.01; maxpool output
+``(x - mean) / (sqrt(var) + 1e-6)``; maxpool output
 ``(w + padding - size) // stride + 1`` with ``padding // 2`` on the top-left; ``route`` indices
 relative to the current layer; ``reorg`` indexed exactly as ``reorg_cpu`` (forward=0) indexes.
 """
@@ -13,7 +13,9 @@ from torch import nn
 import torch.nn.functional as F
 
 BN_EPS = 1e-6
-BN_MOMENTUM = 0.01
+# Darknet updates rolling statistics at 0.01 over 80k+ iterations; the short CPU trainings
+# here move the weights too fast for such a slow average, so they use PyTorch's 0.1
+BN_MOMENTUM = 0.1
 LEAKY_SLOPE = 0.1
 
 
@@ -22,7 +24,8 @@ class DarknetBatchNorm(nn.Module):
     Batch norm with Darknet's epsilon placement: ``(x - mean) / (sqrt(var) + 1e-6)``.
 
     ``weight`` holds Darknet's ``scales``, ``bias`` its ``biases``; the rolling statistics are
-    buffers. Training uses the batch statistics (unbiased variance, as Darknet does).
+    buffers. Training uses the batch statistics (unbiased variance, as Darknet does) and
+    updates the rolling ones at :data:`BN_MOMENTUM`.
     """
 
     def __init__(self, channels):
