@@ -23,7 +23,8 @@ CROP = 224
 
 
 def vgg16_features(width_divisor=1):
-    """Build VGG16's convolutional trunk.
+    """
+    Build VGG16's convolutional trunk.
 
     :param width_divisor: divide every width by this (1 = VGG16)
     :returns: an ``nn.Sequential`` mapping ``[N, 3, 224, 224]`` to ``[N, 512 / d, 7, 7]``
@@ -40,7 +41,8 @@ def vgg16_features(width_divisor=1):
 
 
 def crop_pedestrian(image, box, scale=2.0, size=CROP):
-    """Cut PIEPredict's context crop: the box squarified, enlarged, resized.
+    """
+    Cut PIEPredict's context crop: the box squarified, enlarged, resized.
 
     :param image: ``[H, W, 3]`` uint8 RGB
     :param box: ``(x1, y1, x2, y2)`` pixels
@@ -65,7 +67,8 @@ class ValidConvLSTM(nn.Module):
     """A ConvLSTM with Keras' ``padding='valid'``: one conv over ``[x, h_padded]``."""
 
     def __init__(self, in_channels, hidden=64, kernel=2):
-        """Create the gate convolutions.
+        """
+        Create the gate convolutions.
 
         :param in_channels: input channels
         :param hidden: filters (64)
@@ -78,7 +81,8 @@ class ValidConvLSTM(nn.Module):
         self.hidden_conv = nn.Conv2d(hidden, 4 * hidden, kernel, bias=False)
 
     def forward(self, sequence):
-        """Run over a sequence.
+        """
+        Run over a sequence.
 
         :param sequence: ``[N, T, C, 7, 7]``
         :returns: the last hidden state ``[N, hidden, 7 - k + 1, 7 - k + 1]``
@@ -101,7 +105,8 @@ class SequentialIntent(nn.Module):
     """VGG16 crop features, a ConvLSTM over them and an LSTM over the boxes, to p(cross)."""
 
     def __init__(self, width_divisor=1, seq_len=15, box_hidden=64, fc=128):
-        """Create the networks.
+        """
+        Create the networks.
 
         :param width_divisor: 1 for VGG16, 4 for the reduced-width variant
         :param seq_len: ``T`` (15)
@@ -119,7 +124,8 @@ class SequentialIntent(nn.Module):
         self.name = 'VGG16' if width_divisor == 1 else f'VGG16/{width_divisor}'
 
     def crop_features(self, crops):
-        """Encode crops.
+        """
+        Encode crops.
 
         :param crops: ``[N, 3, 224, 224]`` RGB in [0, 1]
         :returns: ``[N, C, 7, 7]``
@@ -127,7 +133,8 @@ class SequentialIntent(nn.Module):
         return self.vgg(crops)
 
     def head_from_features(self, features, boxes):
-        """Predict from cached crop features and boxes.
+        """
+        Predict from cached crop features and boxes.
 
         :param features: ``[N, T, C, 7, 7]``
         :param boxes: ``[N, T, 4]`` boxes normalised by the image size
@@ -138,7 +145,8 @@ class SequentialIntent(nn.Module):
         return torch.sigmoid(self.head(torch.cat([image, h[-1]], dim=1))).squeeze(1)
 
     def forward(self, crops, boxes):
-        """Predict from crops.
+        """
+        Predict from crops.
 
         :param crops: ``[N, T, 3, 224, 224]``
         :param boxes: ``[N, T, 4]``
@@ -150,14 +158,16 @@ class SequentialIntent(nn.Module):
 
 
 class SequentialStream:
-    """Run the baseline frame by frame, caching each track's features (a sane streaming port).
+    """
+    Run the baseline frame by frame, caching each track's features (a sane streaming port).
 
     Each frame costs one VGG16 pass per pedestrian (its new crop) and the two recurrent heads
     per pedestrian over the cached window; the 14 older crops are not encoded again.
     """
 
     def __init__(self, model, device='cpu'):
-        """Wrap a model.
+        """
+        Wrap a model.
 
         :param model: a :class:`SequentialIntent`
         :param device: where it runs
@@ -169,7 +179,8 @@ class SequentialStream:
 
     @torch.inference_mode()
     def process(self, image, boxes, track_ids):
-        """Process one frame.
+        """
+        Process one frame.
 
         :param image: ``[H, W, 3]`` uint8 RGB
         :param boxes: ``[K, 4]`` pixel boxes of the detected pedestrians
