@@ -38,7 +38,10 @@ demo: install
 	$(INSTALLED)/pedmtl demo bags/pedmtl_demo --out out
 
 bench: install
-	@echo 'pedmtl bench lands with the benchmarks issue; nothing to run yet'
+	@mkdir -p out
+	$(INSTALLED)/pedmtl bench --config edge --plot out/bench_edge.png --json > out/bench_edge.json
+	$(INSTALLED)/pedmtl bench --config paper --plot out/bench_paper.png --json > out/bench_paper.json
+	$(PY) -c "import json, sys; sys.path.insert(0, '.'); from pedmtl_ros.bench import format_table; [print(n, format_table(json.load(open(f'out/bench_{n}.json'))), sep='\n') for n in ('edge', 'paper')]"
 
 lint: install
 	$(PY) -m pytest -q test/test_flake8.py test/test_pep257.py

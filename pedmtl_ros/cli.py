@@ -259,6 +259,29 @@ def cmd_demo(args):
     return 0 if summary['frames_out'] else 1
 
 
+def cmd_bench(args):
+    """
+    Run ``pedmtl bench``: single shot against sequential, per pedestrian count.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.bench import format_table, run_bench, to_json, write_plot
+    from pedmtl_ros.inference import resolve_device
+    resolve_device(args.device)
+    try:
+        peds = [int(v) for v in args.peds.split(',')]
+    except ValueError:
+        raise ValueError(f'--peds must be comma-separated integers, got {args.peds!r}') from None
+    result = run_bench(args.config, peds, args.device, args.repeats, args.warmup,
+                       vgg_divisor=args.vgg_divisor, checkpoint=args.checkpoint,
+                       log=(lambda _: None) if args.json else print)
+    if args.plot:
+        write_plot(result, args.plot)
+    print(to_json(result) if args.json else format_table(result))
+    return 0
+
+
 def build_parser():
     """
     Build the argument parser.
@@ -353,6 +376,19 @@ def build_parser():
     demo.add_argument('--rate', type=float, default=1.0, help='playback speed (1.0)')
     demo.add_argument('--quiet', action='store_true', help='print only the summary')
     demo.set_defaults(func=cmd_demo)
+
+    bench = verbs.add_parser('bench', help='latency of single shot against sequential')
+    bench.add_argument('--config', default='edge', choices=('paper', 'edge'))
+    bench.add_argument('--checkpoint', help='time this checkpoint instead of --config')
+    bench.add_argument('--peds', default='0,1,2,4,8,16,32', help='pedestrian counts')
+    bench.add_argument('--device', default='cpu')
+    bench.add_argument('--repeats', type=int, default=5, help='timed rounds per count (5)')
+    bench.add_argument('--warmup', type=int, default=2, help='untimed rounds first (2)')
+    bench.add_argument('--vgg-divisor', type=int, default=1,
+                       help='sequential backbone width divisor (1 = VGG16)')
+    bench.add_argument('--json', action='store_true', help='print JSON')
+    bench.add_argument('--plot', help='write a latency plot (PNG)')
+    bench.set_defaults(func=cmd_bench)
 
     play = verbs.add_parser('play', help='publish a bag through rclpy with its timing')
     play.add_argument('bag', help='the bag directory')

@@ -1,0 +1,194 @@
+"""
+``pedmtl bench``: the paper's Table 3 measured here, single shot against sequential.
+
+All variants run in one process on the same frames, interleaved round-robin after a warm-up,
+for each pedestrian count:
+
+- **detector only**: preprocessing, YOLOv2, decoding and NMS;
+- **single shot**: the streaming engine, trunk then the detector rest and the ConvLSTM head in
+  two threads, then association of ``peds`` pedestrians;
+- **single shot, serial heads**: the same engine with the heads one after the other;
+- **sequential**: the detector, then per pedestrian a VGG16 crop encoding and the ConvLSTM and
+  box LSTM over its cached window (per-track caches, as a streaming port would keep).
+
+Pedestrian boxes for the association and the sequential branch are placed on the frame, so the
+work per pedestrian is real whatever the (demo or random) weights detect.
+"""
+
+import json
+import resource
+import time
+
+import numpy as np
+from pedmtl_ros.config import preset
+from pedmtl_ros.engine import StreamingEngine
+from pedmtl_ros.inference import detect
+from pedmtl_ros.model.multitask import associate, MultitaskNet
+from pedmtl_ros.model.sequential import SequentialIntent, SequentialStream
+import torch
+
+
+def _param_mb(*modules):
+    return sum(p.numel() * p.element_size() for m in modules for p in m.parameters()) / 2**20
+
+
+def _boxes(count, size, rng):
+    h, w = size
+    x = rng.uniform(0, w - 40, count)
+    y = rng.uniform(h * 0.4, h - 90, count)
+    return np.stack([x, y, x + 30, y + 80], axis=1)
+
+
+def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats=5, warmup=2,
+              seed=0, vgg_divisor=1, checkpoint=None, log=print):
+    """
+    Measure every variant.
+
+    :param config: ``paper`` or ``edge`` (ignored when ``checkpoint`` is given)
+    :param peds: the pedestrian counts
+    :param device: ``cpu`` or ``cuda``
+    :param repeats: timed rounds per count
+    :param warmup: untimed rounds first
+    :param seed: the seed of weights, frames and boxes
+    :param vgg_divisor: 1 for VGG16 in the sequential branch, 4 for the reduced variant
+    :param checkpoint: a checkpoint to time instead of a fresh ``config`` model
+    :param log: where progress goes
+    :returns: the JSON-ready result (median and p95 in ms per variant and count)
+    """
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    if checkpoint:
+        from pedmtl_ros.checkpoint import load_checkpoint
+        model = load_checkpoint(checkpoint, device)['model']
+    else:
+        model = MultitaskNet(preset(config)).eval()
+    model.to(device)
+    sequential = SequentialIntent(width_divisor=vgg_divisor).eval()
+    stream = SequentialStream(sequential, device)
+    size = (360, 640)
+    frames = [rng.integers(0, 256, size + (3,), dtype=np.uint8) for _ in range(16)]
+    parallel = StreamingEngine(model, device, conf_threshold=0.25)
+    serial = StreamingEngine(model, device, conf_threshold=0.25, parallel=False)
+    sync = torch.cuda.synchronize if str(device).startswith('cuda') else (lambda: None)
+    grid = model.detector.grid
+    results = []
+    frame_index = [0]
+
+    def next_frame():
+        frame_index[0] += 1
+        return frames[frame_index[0] % len(frames)]
+
+    def single_shot(engine, count):
+        def run():
+            result = engine.process(next_frame())
+            cells = torch.stack([torch.randint(0, grid[0], (count,)),
+                                 torch.randint(0, grid[1], (count,)),
+                                 torch.randint(0, model.detector.num_anchors, (count,))], 1)
+            p = torch.rand(model.detector.num_anchors, *grid)
+            associate(cells.to(p.device), p)
+            return result
+        return run
+
+    def sequential_run(count):
+        boxes = _boxes(count, size, rng)
+        tracks = list(range(count))
+
+        def run():
+            image = next_frame()
+            detect(model.detector, image, 0.25, 0.45, device)
+            stream.process(image, boxes, tracks)
+        return run
+
+    for count in peds:
+        # fill every engine's window and every track's cache first
+        for _ in range(model.config.seq_len):
+            parallel.process(next_frame())
+            serial.process(next_frame())
+        for _ in range(sequential.seq_len):
+            stream.process(next_frame(), _boxes(count, size, rng), list(range(count)))
+        variants = {'detector': lambda: detect(model.detector, next_frame(), 0.25, 0.45, device),
+                    'single_shot': single_shot(parallel, count),
+                    'single_shot_serial': single_shot(serial, count),
+                    'sequential': sequential_run(count)}
+        times = {name: [] for name in variants}
+        for round_index in range(warmup + repeats):
+            for name, run in variants.items():
+                sync()
+                start = time.perf_counter()
+                run()
+                sync()
+                if round_index >= warmup:
+                    times[name].append((time.perf_counter() - start) * 1e3)
+        row = {'peds': count}
+        for name, values in times.items():
+            row[f'{name}_ms'] = float(np.median(values))
+            row[f'{name}_p95_ms'] = float(np.percentile(values, 95))
+        results.append(row)
+        log(f'{count:3d} peds: detector {row["detector_ms"]:.1f} ms, single shot '
+            f'{row["single_shot_ms"]:.1f} ms (serial {row["single_shot_serial_ms"]:.1f}), '
+            f'sequential {row["sequential_ms"]:.1f} ms')
+    parallel.close()
+    serial.close()
+    crop_ms = None
+    if results:
+        # the per-crop cost of the sequential branch, for the ratio's ceiling
+        crop = torch.rand(1, 3, 224, 224, device=device)
+        with torch.inference_mode():
+            for _ in range(2):
+                sequential.crop_features(crop)
+            samples = []
+            for _ in range(repeats):
+                sync()
+                start = time.perf_counter()
+                sequential.crop_features(crop)
+                sync()
+                samples.append((time.perf_counter() - start) * 1e3)
+        crop_ms = float(np.median(samples))
+    return {'config': model.config.name, 'device': str(device),
+            'threads': torch.get_num_threads(), 'repeats': repeats,
+            'sequential_backbone': sequential.name, 'results': results,
+            'vgg16_crop_ms': crop_ms,
+            'param_mb': {'single_shot': _param_mb(model),
+                         'sequential': _param_mb(model.detector, sequential)},
+            'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def write_plot(result, path):
+    """
+    Plot latency against pedestrian count.
+
+    :param result: the dict of :func:`run_bench`
+    :param path: the PNG
+    :returns: the path
+    """
+    from pedmtl_ros.plotting import line_plot
+    peds = [r['peds'] for r in result['results']]
+    series = {name.replace('_', ' '): (peds, [r[f'{name}_ms'] for r in result['results']])
+              for name in ('detector', 'single_shot', 'single_shot_serial', 'sequential')}
+    return line_plot(path, series, 'pedestrians', 'ms per frame',
+                     f'{result["config"]} on {result["device"]} ({result["threads"]} threads)')
+
+
+def format_table(result):
+    """
+    Render the measurements as a Markdown table.
+
+    :param result: the dict of :func:`run_bench`
+    :returns: the table text
+    """
+    lines = ['| peds | detector ms | single shot ms | serial heads ms | sequential ms |',
+             '|---|---|---|---|---|']
+    for r in result['results']:
+        lines.append(f'| {r["peds"]} | {r["detector_ms"]:.1f} | {r["single_shot_ms"]:.1f} | '
+                     f'{r["single_shot_serial_ms"]:.1f} | {r["sequential_ms"]:.1f} |')
+    return '\n'.join(lines)
+
+
+def to_json(result):
+    """
+    Serialise a result.
+
+    :param result: the dict of :func:`run_bench`
+    :returns: JSON text
+    """
+    return json.dumps(result, indent=2)

@@ -1,0 +1,44 @@
+"""`pedmtl bench`: every variant measured, the JSON shape of the issue, a plot."""
+
+import json
+
+from conftest import tiny_config
+from pedmtl_ros.bench import format_table, run_bench, write_plot
+from pedmtl_ros.checkpoint import save_checkpoint
+from pedmtl_ros.cli import main
+from pedmtl_ros.model.multitask import MultitaskNet
+import torch
+
+
+def _checkpoint(tmp_path):
+    torch.manual_seed(0)
+    path = tmp_path / 'tiny.safetensors'
+    save_checkpoint(path, MultitaskNet(tiny_config()), fps=10.0)
+    return path
+
+
+def test_bench_measures_every_variant(tmp_path):
+    result = run_bench(peds=(0, 3), repeats=2, warmup=1, vgg_divisor=16,
+                       checkpoint=_checkpoint(tmp_path), log=lambda _: None)
+    assert [r['peds'] for r in result['results']] == [0, 3]
+    for row in result['results']:
+        for name in ('detector', 'single_shot', 'single_shot_serial', 'sequential'):
+            assert row[f'{name}_ms'] > 0 and row[f'{name}_p95_ms'] >= row[f'{name}_ms']
+    assert set(result) >= {'config', 'device', 'threads', 'results', 'param_mb', 'peak_rss_mb'}
+    from pedmtl_ros.model.sequential import SequentialIntent
+    detector = MultitaskNet(tiny_config()).detector
+    want = sum(p.numel() * 4 for m in (detector, SequentialIntent(width_divisor=16))
+               for p in m.parameters()) / 2**20
+    assert result['param_mb']['sequential'] == want
+    assert write_plot(result, tmp_path / 'b.png').is_file()
+    assert format_table(result).count('\n') == 3
+
+
+def test_bench_cli_json(tmp_path, capsys):
+    code = main(['bench', '--checkpoint', str(_checkpoint(tmp_path)), '--peds', '0,1',
+                 '--repeats', '1', '--warmup', '0', '--vgg-divisor', '16', '--json'])
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    assert list(data['results'][0])[:5] == ['peds', 'detector_ms', 'detector_p95_ms',
+                                            'single_shot_ms', 'single_shot_p95_ms']
+    assert main(['bench', '--peds', 'a,b']) == 2
