@@ -282,6 +282,24 @@ def cmd_bench(args):
     return 0
 
 
+def cmd_baseline(args):
+    """
+    Run ``pedmtl baseline``: train and evaluate the sequential baseline.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.baseline import run_baseline
+    from pedmtl_ros.evaluate import format_result
+    result = run_baseline(args.root, args.out, args.fps, width_divisor=args.vgg_divisor,
+                          epochs=args.epochs, seed=args.seed, cache_dir=args.cache,
+                          vgg_weights=args.vgg_weights)
+    result.update({'checkpoint': str(Path(args.out) / 'baseline.safetensors'), 'split': 'test',
+                   'tap_layer': '-', 'map50': {}})
+    print(format_result(result).replace('tap conv -, ', ''))
+    return 0
+
+
 def build_parser():
     """
     Build the argument parser.
@@ -389,6 +407,19 @@ def build_parser():
     bench.add_argument('--json', action='store_true', help='print JSON')
     bench.add_argument('--plot', help='write a latency plot (PNG)')
     bench.set_defaults(func=cmd_bench)
+
+    baseline = verbs.add_parser('baseline', help='train and evaluate the sequential baseline')
+    baseline.add_argument('root', help='a PIE-layout dataset')
+    baseline.add_argument('--out', default='runs/baseline', help='the run directory')
+    baseline.add_argument('--fps', type=float, default=10.0)
+    baseline.add_argument('--vgg-divisor', type=int, default=4,
+                          help='VGG16 width divisor (4: the reduced-width VGG16/4)')
+    baseline.add_argument('--vgg-weights', help='safetensors VGG16 trunk weights (default: '
+                                                'random, as no ImageNet weights ship)')
+    baseline.add_argument('--epochs', type=int, default=15)
+    baseline.add_argument('--seed', type=int, default=0)
+    baseline.add_argument('--cache', help='frame cache directory')
+    baseline.set_defaults(func=cmd_baseline)
 
     play = verbs.add_parser('play', help='publish a bag through rclpy with its timing')
     play.add_argument('bag', help='the bag directory')
