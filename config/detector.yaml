@@ -35,6 +35,8 @@
     cy: 573.5538287373604
     # frames per second sampled by stamp; 0 = the training rate of the checkpoint (other rates change what the window means)
     processing_rate: 0.0
+    # fold batch norm into the convs and compute the first ConvLSTM projection of each frame once (equal to the reference within 1e-4)
+    optimize: true
     # largest accepted image width or height
     max_image_side: 8192
     # seconds between repeated warnings of one kind

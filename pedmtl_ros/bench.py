@@ -8,6 +8,8 @@ for each pedestrian count:
 - **single shot**: the streaming engine, trunk then the detector rest and the ConvLSTM head in
   two threads, then association of ``peds`` pedestrians;
 - **single shot, serial heads**: the same engine with the heads one after the other;
+- **single shot, optimized**: batch norm folded, each frame's first ConvLSTM projection kept in
+  a ring instead of recomputed for the whole window;
 - **sequential**: the detector, then per pedestrian a VGG16 crop encoding and the ConvLSTM and
   box LSTM over its cached window (per-track caches, as a streaming port would keep).
 
@@ -69,6 +71,7 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     frames = [rng.integers(0, 256, size + (3,), dtype=np.uint8) for _ in range(16)]
     parallel = StreamingEngine(model, device, conf_threshold=0.25)
     serial = StreamingEngine(model, device, conf_threshold=0.25, parallel=False)
+    optimized = StreamingEngine(model, device, conf_threshold=0.25, optimize=True)
     sync = torch.cuda.synchronize if str(device).startswith('cuda') else (lambda: None)
     grid = model.detector.grid
     results = []
@@ -104,11 +107,13 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
         for _ in range(model.config.seq_len):
             parallel.process(next_frame())
             serial.process(next_frame())
+            optimized.process(next_frame())
         for _ in range(sequential.seq_len):
             stream.process(next_frame(), _boxes(count, size, rng), list(range(count)))
         variants = {'detector': lambda: detect(model.detector, next_frame(), 0.25, 0.45, device),
                     'single_shot': single_shot(parallel, count),
                     'single_shot_serial': single_shot(serial, count),
+                    'single_shot_optimized': single_shot(optimized, count),
                     'sequential': sequential_run(count)}
         times = {name: [] for name in variants}
         for round_index in range(warmup + repeats):
@@ -125,10 +130,11 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             row[f'{name}_p95_ms'] = float(np.percentile(values, 95))
         results.append(row)
         log(f'{count:3d} peds: detector {row["detector_ms"]:.1f} ms, single shot '
-            f'{row["single_shot_ms"]:.1f} ms (serial {row["single_shot_serial_ms"]:.1f}), '
+            f'{row["single_shot_ms"]:.1f} ms (serial {row["single_shot_serial_ms"]:.1f}, '
+            f'optimized {row["single_shot_optimized_ms"]:.1f}), '
             f'sequential {row["sequential_ms"]:.1f} ms')
-    parallel.close()
-    serial.close()
+    for engine in (parallel, serial, optimized):
+        engine.close()
     crop_ms = None
     if results:
         # the per-crop cost of the sequential branch, for the ratio's ceiling
@@ -164,7 +170,8 @@ def write_plot(result, path):
     from pedmtl_ros.plotting import line_plot
     peds = [r['peds'] for r in result['results']]
     series = {name.replace('_', ' '): (peds, [r[f'{name}_ms'] for r in result['results']])
-              for name in ('detector', 'single_shot', 'single_shot_serial', 'sequential')}
+              for name in ('detector', 'single_shot', 'single_shot_serial',
+                           'single_shot_optimized', 'sequential')}
     return line_plot(path, series, 'pedestrians', 'ms per frame',
                      f'{result["config"]} on {result["device"]} ({result["threads"]} threads)')
 
@@ -176,11 +183,12 @@ def format_table(result):
     :param result: the dict of :func:`run_bench`
     :returns: the table text
     """
-    lines = ['| peds | detector ms | single shot ms | serial heads ms | sequential ms |',
-             '|---|---|---|---|---|']
+    lines = ['| peds | detector ms | single shot ms | serial heads ms | optimized ms | '
+             'sequential ms |', '|---|---|---|---|---|---|']
     for r in result['results']:
         lines.append(f'| {r["peds"]} | {r["detector_ms"]:.1f} | {r["single_shot_ms"]:.1f} | '
-                     f'{r["single_shot_serial_ms"]:.1f} | {r["sequential_ms"]:.1f} |')
+                     f'{r["single_shot_serial_ms"]:.1f} | {r["single_shot_optimized_ms"]:.1f} | '
+                     f'{r["sequential_ms"]:.1f} |')
     return '\n'.join(lines)
 
 

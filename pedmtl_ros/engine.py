@@ -130,7 +130,7 @@ class StreamingEngine:
     """Run the multitask network frame by frame."""
 
     def __init__(self, model, device='cpu', conf_threshold=0.25, nms_threshold=0.45,
-                 intent_threshold=0.5, parallel=True, max_detections=300):
+                 intent_threshold=0.5, parallel=True, max_detections=300, optimize=False):
         """
         Prepare the model, the ring buffer and the two head threads.
 
@@ -141,12 +141,22 @@ class StreamingEngine:
         :param intent_threshold: ``p_cross`` at or above which intent is "crossing"
         :param parallel: run the two heads in parallel threads (``False``: one after the other)
         :param max_detections: the most detections kept per frame
+        :param optimize: run a copy of the model with batch norm folded into the convs, and
+            keep each frame's first-layer ConvLSTM input projection in a second ring so it is
+            computed once instead of ``T`` times (outputs equal the reference within 1e-4)
         :raises ValueError: for a bad device or threshold
         """
         if not 0.0 <= intent_threshold <= 1.0:
             raise ValueError(f'intent_threshold must lie in [0, 1], got {intent_threshold}')
         self.device = resolve_device(device)
-        self.model = model.to(self.device).eval()
+        model = model.to(self.device).eval()
+        if optimize:
+            import copy
+            from pedmtl_ros.model.darknet import fuse_batchnorm
+            model = copy.deepcopy(model)
+            fuse_batchnorm(model)
+        self.optimize = optimize
+        self.model = model
         self.detector = model.detector
         self.conf_threshold = conf_threshold
         self.nms_threshold = nms_threshold
@@ -155,11 +165,16 @@ class StreamingEngine:
         self.pedestrian_class = model.config.pedestrian_class
         shape = (self.detector.tap_channels,) + tuple(self.detector.grid)
         self.ring = FeatureRing(model.config.seq_len, shape, self.device)
+        gate_shape = (model.intent.cells[0].input_conv.out_channels,) + tuple(self.detector.grid)
+        self.gates = FeatureRing(model.config.seq_len, gate_shape, self.device) \
+            if optimize else None
         self.pool = ThreadPoolExecutor(2, thread_name_prefix='pedmtl-head') if parallel else None
 
     def reset(self):
         """Empty the ring buffer: intention is unknown until it refills."""
         self.ring.reset()
+        if self.gates is not None:
+            self.gates.reset()
 
     def close(self):
         """Stop the head threads."""
@@ -190,6 +205,13 @@ class StreamingEngine:
     def _intent_head(self, window):
         return self.model.intent(window.unsqueeze(0))
 
+    def _intent_from_gates(self, tap):
+        # the new frame's input projection, once; the window's older ones are in the ring
+        self.gates.push(self.model.intent.input_gates(tap)[0])
+        if not self.gates.full:
+            return None
+        return self.model.intent.forward_gates(self.gates.ordered().unsqueeze(0))
+
     def process(self, image):
         """
         Process one frame.
@@ -206,9 +228,11 @@ class StreamingEngine:
             self.ring.push(tap[0])
             timings['trunk'] = (start, time.perf_counter())
             ready = self.ring.full
-            window = self.ring.ordered() if ready else None
+            window = self.ring.ordered() if ready and not self.optimize else None
         jobs = [('detector', self.detector.rest, cache)]
-        if ready:
+        if self.optimize:
+            jobs.append(('intent', self._intent_from_gates, tap))
+        elif ready:
             jobs.append(('intent', self._intent_head, window))
         if self.pool is not None:
             futures = [self.pool.submit(self._timed, name, timings, fn, arg)

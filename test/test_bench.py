@@ -22,7 +22,8 @@ def test_bench_measures_every_variant(tmp_path):
                        checkpoint=_checkpoint(tmp_path), log=lambda _: None)
     assert [r['peds'] for r in result['results']] == [0, 3]
     for row in result['results']:
-        for name in ('detector', 'single_shot', 'single_shot_serial', 'sequential'):
+        for name in ('detector', 'single_shot', 'single_shot_serial', 'single_shot_optimized',
+                     'sequential'):
             assert row[f'{name}_ms'] > 0 and row[f'{name}_p95_ms'] >= row[f'{name}_ms']
     assert set(result) >= {'config', 'device', 'threads', 'results', 'param_mb', 'peak_rss_mb'}
     from pedmtl_ros.model.sequential import SequentialIntent

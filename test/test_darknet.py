@@ -165,3 +165,15 @@ def test_darknet_rejects_inconsistent_cfg(edit, message):
 
 def test_darknet_shared_dir_holds_real_cfgs():
     assert shared_file('data', 'darknet', 'yolov2-voc.cfg').parent == DARKNET_CFGS
+
+
+def test_fuse_batchnorm_keeps_outputs():
+    import copy
+    from pedmtl_ros.model.darknet import fuse_batchnorm
+    net = Darknet(parse_cfg_text(TINY_CFG)).eval()
+    randomize_bn(net, seed=3)
+    fused = copy.deepcopy(net)
+    assert fuse_batchnorm(fused) == 7  # every conv but the linear output conv
+    x = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        torch.testing.assert_close(fused(x), net(x), atol=1e-4, rtol=1e-4)

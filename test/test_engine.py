@@ -129,3 +129,28 @@ def test_engine_rejects_bad_image_and_device(tiny_model):
         assert engine.ring.count == 0
     with pytest.raises(ValueError, match='device'):
         StreamingEngine(tiny_model, device='tpu')
+
+
+def test_engine_optimized_path_equals_reference(tiny_model):
+    frames = _frames(9)
+    kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000}
+    with StreamingEngine(tiny_model, **kwargs) as ref, \
+            StreamingEngine(tiny_model, optimize=True, **kwargs) as fast:
+        for index, frame in enumerate(frames):
+            a, b = ref.process(frame), fast.process(frame)
+            assert a.intent_ready == b.intent_ready
+            # near-equal scores may swap places: compare cell by cell
+            oa, ob = (r.detections.cells @ torch.tensor([10000, 10, 1]) for r in (a, b))
+            oa, ob = oa.argsort(), ob.argsort()
+            torch.testing.assert_close(b.detections.scores[ob], a.detections.scores[oa],
+                                       atol=1e-4, rtol=0)
+            torch.testing.assert_close(b.detections.boxes[ob], a.detections.boxes[oa],
+                                       atol=1e-3, rtol=1e-4)
+            if a.intent_ready:
+                got = {p.cell: p.p_cross for p in b.pedestrians}
+                want = {p.cell: p.p_cross for p in a.pedestrians}
+                assert got.keys() == want.keys()
+                assert max(abs(got[c] - want[c]) for c in want) < 1e-4, index
+    assert all(layer.bn is None for layer in fast.model.modules()
+               if hasattr(layer, 'bn'))
+    assert any(getattr(layer, 'bn', None) is not None for layer in tiny_model.modules())

@@ -117,6 +117,34 @@ class ConvLayer(nn.Module):
         return self.act(x)
 
 
+def fuse_batchnorm(module):
+    """
+    Fold every Darknet batch norm into its convolution, in place (inference only).
+
+    ``conv(x) * scale + shift`` becomes one convolution with weights ``W * scale`` and bias
+    ``b * scale + shift``, where ``scale = gamma / (sqrt(var) + 1e-6)`` and
+    ``shift = beta - mean * scale``: the same output in one pass fewer.
+
+    :param module: any module holding :class:`ConvLayer` s (eval mode)
+    :returns: the number of layers fused
+    """
+    fused = 0
+    for layer in module.modules():
+        if isinstance(layer, ConvLayer) and layer.bn is not None:
+            bn, conv = layer.bn, layer.conv
+            with torch.no_grad():
+                scale = bn.weight / (bn.running_var.sqrt() + BN_EPS)
+                shift = bn.bias - bn.running_mean * scale
+                new = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size,
+                                conv.stride, conv.padding, groups=conv.groups, bias=True)
+                new.to(conv.weight.device, conv.weight.dtype)
+                new.weight.copy_(conv.weight * scale[:, None, None, None])
+                new.bias.copy_(shift if conv.bias is None else conv.bias * scale + shift)
+            layer.conv, layer.bn = new, None
+            fused += 1
+    return fused
+
+
 class MaxPoolLayer(nn.Module):
     """``[maxpool]`` with Darknet's padding: ``padding // 2`` before, the rest after."""
 

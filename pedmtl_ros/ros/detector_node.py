@@ -62,6 +62,9 @@ PARAMETERS = {
     'processing_rate': (0.0, 'frames per second sampled by stamp; 0 = the training rate '
                              'of the checkpoint (other rates change what the window means)',
                         (0.0, 240.0)),
+    'optimize': (True, 'fold batch norm into the convs and compute the first ConvLSTM '
+                       'projection of each frame once (equal to the reference within 1e-4)',
+                 None),
     'max_image_side': (8192, 'largest accepted image width or height', (1, 65536)),
     'warn_throttle_s': (5.0, 'seconds between repeated warnings of one kind', (0.0, 3600.0)),
     'stale_after_s': (1.0, 'seconds without input before diagnostics report stale input',
@@ -73,13 +76,15 @@ def _descriptor(name, default, description, limits):
     descriptor = ParameterDescriptor(name=name, description=description)
     if isinstance(limits, tuple) and isinstance(limits[0], str):
         descriptor.additional_constraints = 'one of: ' + ', '.join(limits)
+    elif isinstance(default, bool):
+        pass
     elif isinstance(default, float) and limits:
         descriptor.floating_point_range = [FloatingPointRange(from_value=float(limits[0]),
                                                               to_value=float(limits[1]))]
     elif isinstance(default, int) and limits:
         descriptor.integer_range = [IntegerRange(from_value=limits[0], to_value=limits[1],
                                                  step=1)]
-    descriptor.type = {str: ParameterType.PARAMETER_STRING,
+    descriptor.type = {bool: ParameterType.PARAMETER_BOOL, str: ParameterType.PARAMETER_STRING,
                        float: ParameterType.PARAMETER_DOUBLE,
                        int: ParameterType.PARAMETER_INTEGER}[type(default)]
     return descriptor
@@ -143,7 +148,8 @@ class DetectorNode(Node):
                 f'processing_rate {p["processing_rate"]} differs from the checkpoint\'s '
                 f'training rate {loaded["fps"]}: the intention window changes meaning')
         self.engine = StreamingEngine(loaded['model'], p['device'], p['conf_threshold'],
-                                      p['nms_threshold'], p['intent_threshold'])
+                                      p['nms_threshold'], p['intent_threshold'],
+                                      optimize=p['optimize'])
         self.sampler = FrameSampler(self.fps)
         self.tracker = IoUTracker()
         self.camera_info = None
