@@ -10,60 +10,34 @@ class PedmtlError(Exception):
     """Base class: a one-line message that says what went wrong and where."""
 
 
-class ConfigError(PedmtlError, ValueError):
+class LocatedError(PedmtlError):
+    """An error about one file or section: ``<where>: <problem>``."""
+
+    def __init__(self, where, problem):
+        """
+        Build the message from the place and the problem.
+
+        :param where: the file or section the problem was found in
+        :param problem: what is wrong, in a few words
+        """
+        super().__init__(f'{where}: {problem}')
+        self.where = where
+
+
+class ConfigError(LocatedError, ValueError):
     """A Darknet cfg or model configuration is malformed or unsupported."""
 
-    def __init__(self, source, problem):
-        """
-        Build the message from the offending source and the problem.
 
-        :param source: the file or section the problem was found in
-        :param problem: what is wrong, in a few words
-        """
-        super().__init__(f'{source}: {problem}')
-        self.source = source
-
-
-class WeightsError(PedmtlError):
+class WeightsError(LocatedError):
     """A Darknet ``.weights`` file does not fit the network it is loaded into."""
 
-    def __init__(self, path, problem):
-        """
-        Build the message from the file and the problem.
 
-        :param path: the weights file
-        :param problem: what is wrong, in a few words
-        """
-        super().__init__(f'{path}: {problem}')
-        self.path = path
-
-
-class CheckpointError(PedmtlError):
+class CheckpointError(LocatedError):
     """A checkpoint is missing, truncated, unsafe or does not match its model."""
 
-    def __init__(self, path, problem):
-        """
-        Build the message from the file and the problem.
 
-        :param path: the checkpoint file
-        :param problem: what is wrong, in a few words
-        """
-        super().__init__(f'{path}: {problem}')
-        self.path = path
-
-
-class InputError(PedmtlError):
-    """An input file (image, video, annotation) cannot be used."""
-
-    def __init__(self, path, problem):
-        """
-        Build the message from the file and the problem.
-
-        :param path: the input file
-        :param problem: what is wrong, in a few words
-        """
-        super().__init__(f'{path}: {problem}')
-        self.path = path
+class InputError(LocatedError):
+    """An input file (image, video, annotation, bag) cannot be used."""
 
 
 class MessageError(PedmtlError):

@@ -7,6 +7,10 @@ from pedmtl_ros.data import jaad, pie
 from pedmtl_ros.errors import InputError
 
 
+def _per_frame(peds):
+    return peds['boxes'] / peds['frames'] if peds['frames'] else None
+
+
 def trivial_baseline(positives, total):
     """
     Score the always-"cross" answer.
@@ -19,6 +23,22 @@ def trivial_baseline(positives, total):
         return float('nan'), float('nan')
     rate = positives / total
     return rate, (2 * rate / (1 + rate) if rate > 0 else 0.0)
+
+
+def _count_boxes(video, classes, peds):
+    """
+    Add one video's boxes to the per-class counts and the pedestrian-per-frame tally.
+
+    :param video: a :class:`~pedmtl_ros.data.cvat.CvatVideo`
+    :param classes: a ``Counter`` of boxes per label, updated
+    :param peds: a ``Counter`` with ``boxes`` and ``frames`` (frames with a pedestrian), updated
+    """
+    for track in video.tracks:
+        classes[track.label] += len(track.frames)
+    per_frame = Counter(f for t in video.tracks if t.label == 'pedestrian'
+                        for f in t.frames.tolist())
+    peds['boxes'] += sum(per_frame.values())
+    peds['frames'] += len(per_frame)
 
 
 def _video_frames(dataset, set_id, video_id, boxes):
@@ -49,8 +69,7 @@ def summarize_pie(root):
     dataset = pie.PieDataset(root)
     splits = {}
     classes = Counter()
-    ped_boxes = 0
-    ped_frames = 0
+    peds = Counter()
     for split, sets in pie.SPLITS.items():
         row = Counter()
         windows_from = set()
@@ -61,12 +80,7 @@ def summarize_pie(root):
                 boxes = None
                 if dataset.annotation_path(set_id, video_id).is_file():
                     boxes = dataset.annotations(set_id, video_id)
-                    for track in boxes.tracks:
-                        classes[track.label] += len(track.frames)
-                    per_frame = Counter(f for t in boxes.tracks if t.label == 'pedestrian'
-                                        for f in t.frames.tolist())
-                    ped_boxes += sum(per_frame.values())
-                    ped_frames += len(per_frame)
+                    _count_boxes(boxes, classes, peds)
                 frames = _video_frames(dataset, set_id, video_id, boxes)
                 if frames is None:
                     frames_known = False
@@ -103,7 +117,7 @@ def summarize_pie(root):
             'trivial_accuracy': accuracy, 'trivial_f1': f1}
     return {'layout': 'pie', 'root': str(root), 'splits': splits,
             'boxes_per_class': dict(sorted(classes.items())),
-            'pedestrians_per_annotated_frame': (ped_boxes / ped_frames) if ped_frames else None}
+            'pedestrians_per_annotated_frame': _per_frame(peds)}
 
 
 def summarize_jaad(root):
@@ -118,7 +132,7 @@ def summarize_jaad(root):
     present = set(dataset.videos())
     splits = {}
     classes = Counter()
-    ped_boxes = ped_frames = 0
+    peds = Counter()
     for split in ('train', 'val', 'test'):
         try:
             ids = [v for v in dataset.split(split) if v in present]
@@ -131,12 +145,7 @@ def summarize_jaad(root):
             video = dataset.annotations(video_id)
             row['videos'] += 1
             row['frames'] += video.num_frames
-            for track in video.tracks:
-                classes[track.label] += len(track.frames)
-            per_frame = Counter(f for t in video.tracks if t.label == 'pedestrian'
-                                for f in t.frames.tolist())
-            ped_boxes += sum(per_frame.values())
-            ped_frames += len(per_frame)
+            _count_boxes(video, classes, peds)
             attributes_file = root / 'annotations_attributes' / f'{video_id}_attributes.xml'
             if attributes_file.is_file():
                 for attrs in dataset.attributes(video_id).values():
@@ -147,7 +156,7 @@ def summarize_jaad(root):
         splits[split] = dict(row)
     return {'layout': 'jaad', 'root': str(root), 'splits': splits,
             'boxes_per_class': dict(sorted(classes.items())),
-            'pedestrians_per_annotated_frame': (ped_boxes / ped_frames) if ped_frames else None}
+            'pedestrians_per_annotated_frame': _per_frame(peds)}
 
 
 def summarize(root):

@@ -38,6 +38,17 @@ class Section:
         """
         return f'{self.source}:{self.line} [{self.kind}]'
 
+    def _number(self, key, default, kind, noun):
+        raw = self.options.get(key)
+        if raw is None:
+            if default is None:
+                raise ConfigError(self.where(), f'missing required option {key!r}')
+            return kind(default)
+        try:
+            return kind(raw)
+        except ValueError:
+            raise ConfigError(self.where(), f'option {key}={raw!r} is not {noun}') from None
+
     def get_int(self, key, default=None):
         """
         Read an integer option.
@@ -47,15 +58,7 @@ class Section:
         :returns: the integer value
         :raises ConfigError: when the option is missing or not an integer
         """
-        raw = self.options.get(key)
-        if raw is None:
-            if default is None:
-                raise ConfigError(self.where(), f'missing required option {key!r}')
-            return default
-        try:
-            return int(raw)
-        except ValueError:
-            raise ConfigError(self.where(), f'option {key}={raw!r} is not an integer') from None
+        return self._number(key, default, int, 'an integer')
 
     def get_float(self, key, default=None):
         """
@@ -66,15 +69,7 @@ class Section:
         :returns: the float value
         :raises ConfigError: when the option is missing or not a number
         """
-        raw = self.options.get(key)
-        if raw is None:
-            if default is None:
-                raise ConfigError(self.where(), f'missing required option {key!r}')
-            return float(default)
-        try:
-            return float(raw)
-        except ValueError:
-            raise ConfigError(self.where(), f'option {key}={raw!r} is not a number') from None
+        return self._number(key, default, float, 'a number')
 
     def get_str(self, key, default):
         """
