@@ -78,7 +78,8 @@ def _batch(rows, feats):
 
 
 def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=15, batch=16,
-                 lr=1e-3, seed=0, cache_dir=None, vgg_weights=None, progress=True, log=print):
+                 lr=1e-3, seed=0, cache_dir=None, vgg_weights=None, progress=True, log=print,
+                 test_root=None):
     """
     Train the sequential baseline on train/val, evaluate on test.
 
@@ -95,6 +96,7 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=15
     :param vgg_weights: a safetensors state dict for the VGG trunk, or ``None`` (random)
     :param progress: draw progress bars
     :param log: where progress lines go
+    :param test_root: evaluate on this dataset's test split instead of ``root``'s
     :returns: a JSON-ready dict of the evaluation rows, as :func:`pedmtl_ros.evaluate.evaluate`
     """
     from safetensors.torch import load_file, save_file
@@ -115,7 +117,7 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=15
             t = video_targets(dataset, set_id, video_id)
             size_of[(set_id, video_id)] = (t.height, t.width)
     tracks = {s: [t for t in _tracks(dataset, s, step, seq_len)
-                  if (t[0].set_id, t[0].video_id) in size_of] for s in ('train', 'val', 'test')}
+                  if (t[0].set_id, t[0].video_id) in size_of] for s in ('train', 'val')}
     kept = {(t.set_id, t.video_id, t.ped_id)
             for t in pie.balance([t[0] for t in tracks['train']], seed)}
     tracks['train'] = [t for t in tracks['train']
@@ -158,14 +160,16 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=15
     weights = 'random frozen' if not vgg_weights else 'given'
     result = {'model': f'sequential ({model.name}, {weights} VGG weights)', 'fps': fps,
               'seq_len': seq_len, 'rows': {}}
+    if test_root is not None:
+        dataset = pie.PieDataset(test_root)
+        cache = FrameCache(dataset, cache_dir or default_cache_dir(), (360, 640), fps)
+        for set_id, video_id in split_videos(dataset, 'test'):
+            t = video_targets(dataset, set_id, video_id)
+            size_of[(set_id, video_id)] = (t.height, t.width)
     for name, min_height in ROWS:
         rows_tracks = [t for t in _tracks(dataset, 'test', step, seq_len, min_height)
                        if (t[0].set_id, t[0].video_id) in size_of]
-        extra = [t for t in rows_tracks
-                 if (t[0].set_id, t[0].video_id, t[0].ped_id) not in feats or min_height > 0]
-        row_feats = dict(feats)
-        if extra:
-            row_feats.update(_features(model, cache, dataset, extra, size_of, False))
+        row_feats = _features(model, cache, dataset, rows_tracks, size_of, False)
         windows = _windows(rows_tracks, row_feats, seq_len)
         scores, labels = [], []
         with torch.no_grad():

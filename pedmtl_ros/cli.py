@@ -293,7 +293,7 @@ def cmd_baseline(args):
     from pedmtl_ros.evaluate import format_result
     result = run_baseline(args.root, args.out, args.fps, width_divisor=args.vgg_divisor,
                           epochs=args.epochs, seed=args.seed, cache_dir=args.cache,
-                          vgg_weights=args.vgg_weights)
+                          vgg_weights=args.vgg_weights, test_root=args.test_root)
     result.update({'checkpoint': str(Path(args.out) / 'baseline.safetensors'), 'split': 'test',
                    'tap_layer': '-', 'map50': {}})
     print(format_result(result).replace('tap conv -, ', ''))
@@ -417,6 +417,7 @@ def build_parser():
     baseline.add_argument('--vgg-weights', help='safetensors VGG16 trunk weights (default: '
                                                 'random, as no ImageNet weights ship)')
     baseline.add_argument('--epochs', type=int, default=15)
+    baseline.add_argument('--test-root', help='evaluate on the test split of this dataset')
     baseline.add_argument('--seed', type=int, default=0)
     baseline.add_argument('--cache', help='frame cache directory')
     baseline.set_defaults(func=cmd_baseline)
