@@ -142,8 +142,9 @@ def cmd_synth(args):
     """
     from pedmtl_ros.data.synthetic import generate, SynthConfig
     width, height = _size(args.size)
+    sets = tuple(args.sets.split(',')) if args.sets else SynthConfig.sets
     config = SynthConfig(videos=args.videos, seconds=args.seconds, seed=args.seed, width=width,
-                         height=height, jaad_root=args.jaad)
+                         height=height, jaad_root=args.jaad, sets=sets)
     written = generate(args.out, config)
     print(f'wrote {len(written)} videos of {args.seconds:g} s at {width}x{height} to {args.out}')
     return 0
@@ -341,6 +342,7 @@ def build_parser():
     synth.add_argument('--seed', type=int, default=0, help='the seed (0)')
     synth.add_argument('--size', default='1920x1080', help='frame size (PIE: 1920x1080)')
     synth.add_argument('--jaad', help='a JAAD root whose pedestrian tracks some walkers replay')
+    synth.add_argument('--sets', help='comma-separated sets to fill (default: set01..set06)')
     synth.set_defaults(func=cmd_synth)
 
     bag = verbs.add_parser('bag', help='write a rosbag2 (MCAP) bag of a PIE-layout video')
