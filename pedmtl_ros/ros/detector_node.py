@@ -265,7 +265,6 @@ class DetectorNode(Node):
         now = self.get_clock().now().nanoseconds * 1e-9
         self.stats['latency_ms'] = (now - stamp) * 1e3
         self.stats['processed'] += 1
-        self.stats['buffer_fill'] = result.buffer_fill
         if self.image_pub.get_subscription_count():
             self.image_pub.publish(conversions.rgb_to_image(annotate(rgb, table), msg.header))
         if self.marker_pub.get_subscription_count():
