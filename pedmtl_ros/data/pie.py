@@ -13,7 +13,8 @@ per pedestrian the frames from ``exp_start_point`` to ``critical_point``; 15-fra
 stride 7 (overlap 0.5) for train and val and stride 1 for test; label
 ``intention_prob > 0.5``; seeded balancing of train and val tracks only. The optional minimum
 height drops frames whose box is shorter: PIEPredict's ``_height_check`` measures
-``abs(x1 - x2)``, the box *width*; this reader measures the height ``ybr - ytl``.
+``abs(x1 - x2)``, the box *width*; this reader measures the height ``ybr - ytl``, in pixels of
+PIE's 1080-row frames (scaled for datasets at another resolution).
 """
 
 from dataclasses import dataclass
@@ -338,7 +339,8 @@ class PieDataset:
         Build the intention sequences of a split (needs boxes and attributes).
 
         :param split: ``train``, ``val`` or ``test``
-        :param min_height: drop frames whose box is shorter than this (pixels)
+        :param min_height: drop frames whose box is shorter than this, in pixels of a
+            1080-row frame (PIE's resolution; a smaller frame scales the threshold down)
         :returns: a list of :class:`IntentTrack`, sorted by set, video and pedestrian
         :raises InputError: when a pedestrian with attributes has no boxes
         """
@@ -348,8 +350,9 @@ class PieDataset:
                 if not self.attributes_path(set_id, video_id).is_file():
                     continue
                 attributes = self.attributes(set_id, video_id)
-                tracks = {t.object_id: t for t in self.annotations(set_id, video_id).tracks
-                          if t.label == 'pedestrian'}
+                boxes = self.annotations(set_id, video_id)
+                tracks = {t.object_id: t for t in boxes.tracks if t.label == 'pedestrian'}
+                threshold = min_height * boxes.height / 1080.0
                 for ped_id in sorted(attributes):
                     attrs = attributes[ped_id]
                     track = tracks.get(ped_id)
@@ -359,7 +362,7 @@ class PieDataset:
                     keep = (track.frames >= attrs.exp_start_point) & \
                         (track.frames <= attrs.critical_point)
                     heights = track.boxes[:, 3] - track.boxes[:, 1]
-                    keep &= heights >= min_height
+                    keep &= heights >= threshold
                     out.append(IntentTrack(set_id, video_id, ped_id, track.frames[keep],
                                            track.boxes[keep], attrs.intention_prob,
                                            int(attrs.intends_to_cross)))
