@@ -141,3 +141,14 @@ def test_pie_split_names():
     assert pie.set_of('val') == ('set05', 'set06')
     with pytest.raises(ValueError, match='unknown split'):
         pie.set_of('dev')
+
+
+def test_pie_min_height_scales_with_frame_height(tmp_path):
+    dataset = _tiny_pie(tmp_path)
+    path = dataset.annotation_path('set03', 'video_0001')
+    video = pie.read_annotations(path)
+    for track in video.tracks:
+        track.boxes = track.boxes / 2  # the same scene at 960x540
+    path.write_text(cvat_xml(CvatVideo('video_0001', 40, 960, 540, video.tracks)))
+    tall = dataset.intention_tracks('test', min_height=120)  # 60 px at 540 rows
+    assert [len(t.frames) for t in tall] == [18, 25]
