@@ -39,8 +39,8 @@ demo: install
 
 bench: install
 	@mkdir -p out
-	$(INSTALLED)/pedmtl bench --config edge --plot out/bench_edge.png --json > out/bench_edge.json
-	$(INSTALLED)/pedmtl bench --config paper --plot out/bench_paper.png --json > out/bench_paper.json
+	$(INSTALLED)/pedmtl bench --config edge --repeats 3 --warmup 1 --plot out/bench_edge.png --json > out/bench_edge.json
+	$(INSTALLED)/pedmtl bench --config paper --repeats 3 --warmup 1 --plot out/bench_paper.png --json > out/bench_paper.json
 	$(PY) -c "import json, sys; sys.path.insert(0, '.'); from pedmtl_ros.bench import format_table; [print(n, format_table(json.load(open(f'out/bench_{n}.json'))), sep='\n') for n in ('edge', 'paper')]"
 
 lint: install
