@@ -19,3 +19,11 @@ def test_atomic_write_bytes_failure_keeps_old_file_and_no_temp(tmp_path):
         atomic_write_bytes(path, 'not bytes')
     assert path.read_bytes() == b'old'
     assert [p.name for p in tmp_path.iterdir()] == ['f.bin']
+
+
+def test_atomic_write_bytes_honours_umask(tmp_path):
+    import os
+    path = atomic_write_bytes(tmp_path / 'f.bin', b'x')
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask
