@@ -108,8 +108,9 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             parallel.process(next_frame())
             serial.process(next_frame())
             optimized.process(next_frame())
-        for _ in range(sequential.seq_len):
-            stream.process(next_frame(), _boxes(count, size, rng), list(range(count)))
+        with torch.inference_mode():
+            feature = sequential.crop_features(torch.rand(1, 3, 224, 224, device=device))[0]
+        stream.fill(range(count), feature, [0.4, 0.4, 0.45, 0.6])
         variants = {'detector': lambda: detect(model.detector, next_frame(), 0.25, 0.45, device),
                     'single_shot': single_shot(parallel, count),
                     'single_shot_serial': single_shot(serial, count),

@@ -50,3 +50,14 @@ def test_sequential_stream_matches_offline_window():
 def test_sequential_stream_empty_frame():
     stream = SequentialStream(SequentialIntent(width_divisor=8))
     assert stream.process(np.zeros((10, 10, 3), np.uint8), np.zeros((0, 4)), []).shape == (0,)
+
+
+def test_sequential_stream_fill_makes_windows_ready():
+    torch.manual_seed(0)
+    model = SequentialIntent(width_divisor=8, seq_len=3).eval()
+    stream = SequentialStream(model)
+    with torch.no_grad():
+        feature = model.crop_features(torch.rand(1, 3, 224, 224))[0]
+    stream.fill([4], feature, [0.1, 0.1, 0.2, 0.3])
+    out = stream.process(np.zeros((50, 50, 3), np.uint8), np.array([[5.0, 5, 10, 15]]), [4])
+    assert 0.0 <= out[0] <= 1.0

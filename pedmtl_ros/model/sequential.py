@@ -177,6 +177,21 @@ class SequentialStream:
         self.features = {}
         self.boxes = {}
 
+    def fill(self, track_ids, feature, box):
+        """
+        Fill tracks' windows with one feature map, as if they had been seen ``T`` times.
+
+        Benchmarks use it to reach the steady state without encoding ``T`` crops per track.
+
+        :param track_ids: the tracks
+        :param feature: ``[C, 7, 7]`` a crop feature map
+        :param box: ``[4]`` a normalised box
+        """
+        box = torch.as_tensor(box, dtype=torch.float32, device=self.device)
+        for track in track_ids:
+            self.features[track] = deque([feature] * self.model.seq_len, maxlen=self.model.seq_len)
+            self.boxes[track] = deque([box] * self.model.seq_len, maxlen=self.model.seq_len)
+
     @torch.inference_mode()
     def process(self, image, boxes, track_ids):
         """
