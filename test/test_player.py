@@ -40,8 +40,11 @@ def _listen(domain, argv, seconds=30):
     end = time.monotonic() + seconds
     while process.poll() is None and time.monotonic() < end:
         executor.spin_once(timeout_sec=0.02)
-    for _ in range(20):
-        executor.spin_once(timeout_sec=0.02)
+    quiet = 0
+    while quiet < 10:  # drain what is still queued: one callback per spin
+        before = len(images) + len(clocks)
+        executor.spin_once(timeout_sec=0.05)
+        quiet = quiet + 1 if len(images) + len(clocks) == before else 0
     output = process.communicate(timeout=10)[0] if process.poll() is not None else ''
     if process.poll() is None:
         process.kill()

@@ -4,7 +4,8 @@
 It is the replay tool for pip installs, where the rosbag2 CLI is not available; on a Jazzy
 machine ``ros2 bag play`` plays the same bags. Messages go out as the serialised CDR stored in
 the bag, so no conversion happens on the way. ``--clock`` publishes ``/clock`` as
-``ros2 bag play --clock`` does, from the bag's log times.
+``ros2 bag play --clock`` does, from the bag's log times, and rests at the end time for a few
+clock periods after the last message.
 """
 
 import importlib
@@ -106,12 +107,17 @@ def play(path, rate=1.0, loop=False, clock=False, topics=None, wait_s=2.0, clock
                     publishers[connection.id].publish(bytes(raw))
                     sent += 1
                 log(f'played {sent} messages from {path}')
+                if clock_pub is not None and first is not None:
+                    for _ in range(8):  # rest at the end time, so late joiners see it too
+                        clock_pub.publish(Clock(clock=_stamp(timestamp)))
+                        time.sleep(1.0 / clock_hz)
                 if not loop or not rclpy.ok():
                     break
         finally:
             for publisher in list(publishers.values()) + [clock_pub]:
                 if publisher is not None and rclpy.ok():
                     publisher.wait_for_all_acked(Duration(seconds=1.0))
+            time.sleep(0.3)  # let the transport flush what was acknowledged last
             node.destroy_node()
             rclpy.try_shutdown()
         return sent
