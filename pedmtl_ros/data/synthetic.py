@@ -633,7 +633,7 @@ def render_video(config, index, set_id, video_id, clip_path, jaad_tracks=None):
     tracks, attributes = _tracks(set_id, video_id, agents, rows, cw_rows, peds, frames)
     heading = np.cumsum(rng.normal(0, 0.02, frames)) + rng.uniform(0, 360)
     video = CvatVideo(video_id, frames, config.width, config.height, tracks)
-    return video, attributes, z_ego * 0 + speed * 3.6, heading % 360
+    return video, attributes, np.full(frames, speed * 3.6), heading % 360
 
 
 def _depth_hint(obj, frame, z_ego):
