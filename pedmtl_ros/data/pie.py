@@ -57,6 +57,10 @@ TRACK_CODES = {
     'crosswalk': [],
     'transit_station': [('type', 'station_type', 2)],
 }
+# the four parts of the layout: directory and file-name suffix after ``video_XXXX``
+LAYOUT = {'clip': ('PIE_clips', '.mp4'), 'annotation': ('annotations', '_annt.xml'),
+          'attributes': ('annotations_attributes', '_attributes.xml'),
+          'vehicle': ('annotations_vehicle', '_obd.xml')}
 ATTRIBUTE_NUMBERS = ('intention_prob', 'crossing', 'crossing_point', 'critical_point',
                      'exp_start_point', 'num_lanes')
 ATTRIBUTE_STRINGS = ('age', 'gender', 'intersection', 'signalized', 'traffic_direction')
@@ -229,6 +233,10 @@ class PieDataset:
     def _dir(self, kind, set_id):
         return self.root / kind / set_id
 
+    def _file(self, part, set_id, video_id):
+        kind, suffix = LAYOUT[part]
+        return self.root / kind / set_id / f'{video_id}{suffix}'
+
     def sets(self):
         """
         List the sets present in any part of the layout.
@@ -236,8 +244,7 @@ class PieDataset:
         :returns: sorted set ids
         """
         found = set()
-        for kind in ('PIE_clips', 'annotations', 'annotations_attributes',
-                     'annotations_vehicle'):
+        for kind, _ in LAYOUT.values():
             base = self.root / kind
             if base.is_dir():
                 found.update(p.name for p in base.iterdir() if p.is_dir())
@@ -251,10 +258,7 @@ class PieDataset:
         :returns: sorted ``video_XXXX`` ids
         """
         found = set()
-        patterns = {'PIE_clips': '.mp4', 'annotations': '_annt.xml',
-                    'annotations_attributes': '_attributes.xml',
-                    'annotations_vehicle': '_obd.xml'}
-        for kind, suffix in patterns.items():
+        for kind, suffix in LAYOUT.values():
             base = self._dir(kind, set_id)
             if base.is_dir():
                 found.update(p.name[:-len(suffix)] for p in base.iterdir()
@@ -269,7 +273,7 @@ class PieDataset:
         :param video_id: ``video_XXXX``
         :returns: the path (it may not exist)
         """
-        return self._dir('PIE_clips', set_id) / f'{video_id}.mp4'
+        return self._file('clip', set_id, video_id)
 
     def annotation_path(self, set_id, video_id):
         """
@@ -279,7 +283,7 @@ class PieDataset:
         :param video_id: ``video_XXXX``
         :returns: the path (it may not exist)
         """
-        return self._dir('annotations', set_id) / f'{video_id}_annt.xml'
+        return self._file('annotation', set_id, video_id)
 
     def attributes_path(self, set_id, video_id):
         """
@@ -289,7 +293,7 @@ class PieDataset:
         :param video_id: ``video_XXXX``
         :returns: the path (it may not exist)
         """
-        return self._dir('annotations_attributes', set_id) / f'{video_id}_attributes.xml'
+        return self._file('attributes', set_id, video_id)
 
     def vehicle_path(self, set_id, video_id):
         """
@@ -299,7 +303,7 @@ class PieDataset:
         :param video_id: ``video_XXXX``
         :returns: the path (it may not exist)
         """
-        return self._dir('annotations_vehicle', set_id) / f'{video_id}_obd.xml'
+        return self._file('vehicle', set_id, video_id)
 
     def annotations(self, set_id, video_id):
         """
