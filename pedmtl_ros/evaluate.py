@@ -19,7 +19,8 @@ import numpy as np
 from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
 from pedmtl_ros.config import PIE_CLASSES
 from pedmtl_ros.data import pie
-from pedmtl_ros.data.frames import frame_step, FrameCache, split_videos, video_targets
+from pedmtl_ros.data.frames import (frame_step, FrameCache, split_videos, video_targets,
+                                    window_samples)
 from pedmtl_ros.errors import InputError
 from pedmtl_ros.inference import detections_from_raw
 from pedmtl_ros.metrics import average_precision, binary_metrics, match_detections, roc_curve
@@ -78,20 +79,14 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     videos = [video_targets(dataset, *sv) for sv in split_videos(dataset, split)]
     if not videos:
         raise InputError(str(root), f'no {split} videos with clips and annotations')
-    index = {(v.set_id, v.video_id): i for i, v in enumerate(videos)}
     ped_class = model.config.pedestrian_class
     num_classes = model.detector.num_classes
     det_scores = {c: [] for c in range(num_classes)}
     det_hits = {c: [] for c in range(num_classes)}
     truth_count = dict.fromkeys(range(num_classes), 0)
     # windows per row: (video, end frame, ped id, label)
-    rows = {}
-    for name, min_height in ROWS:
-        tracks = [t for t in dataset.intention_tracks(split, min_height)
-                  if (t.set_id, t.video_id) in index]
-        rows[name] = [(index[(t.set_id, t.video_id)], end, t.ped_id, t.label)
-                      for t in tracks for end in [f for f in t.frames.tolist()
-                                                  if f % step == 0][seq - 1::1]]
+    rows = {name: window_samples(dataset, videos, split, step, seq, min_height)
+            for name, min_height in ROWS}
     ends = {(v, f) for windows in rows.values() for v, f, _, _ in windows}
     probs = {}
     total = sum(len(cache.frames(v.set_id, v.video_id)) for v in videos)
