@@ -133,6 +133,35 @@ def cmd_info(args):
     return 0
 
 
+def cmd_anchors(args):
+    """
+    Run ``pedmtl anchors``: fit anchor priors to a split's boxes.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    import numpy as np
+    from pedmtl_ros.config import preset
+    from pedmtl_ros.data import pie
+    from pedmtl_ros.data.frames import split_videos, video_targets
+    from pedmtl_ros.model.anchors import format_anchors, kmeans_anchors
+    from pedmtl_ros.model.yolov2 import YOLOv2
+    dataset = pie.PieDataset(args.root)
+    grid_h, grid_w = YOLOv2(preset(args.config).cfg_text).grid
+    boxes = [t.boxes[f] for sv in split_videos(dataset, args.split)
+             for t in [video_targets(dataset, *sv)] for f in t.boxes]
+    if not boxes:
+        raise InputError(args.root, f'no {args.split} boxes to fit anchors to')
+    boxes = np.concatenate(boxes)
+    shapes = (boxes[:, 2:] - boxes[:, :2]) * np.array([grid_w, grid_h])
+    shapes = shapes[(shapes > 0).all(axis=1)]
+    anchors, mean_iou = kmeans_anchors(shapes, args.k, seed=args.seed)
+    print(f'{len(shapes)} {args.split} boxes, grid {grid_h}x{grid_w}, mean best IoU '
+          f'{mean_iou:.3f}')
+    print(format_anchors(anchors))
+    return 0
+
+
 def cmd_synth(args):
     """
     Run ``pedmtl synth``: write a mini-PIE dataset.
@@ -199,11 +228,32 @@ def cmd_train(args):
                          batch_size=args.batch, lr=args.lr, patience=args.patience,
                          seed=args.seed, tap_layer=args.layer,
                          steps_per_epoch=args.steps_per_epoch, val_samples=args.val_samples,
-                         device=args.device, cache_dir=args.cache or '')
+                         schedule=args.schedule, device=args.device,
+                         lstm_hidden=_widths(args.lstm_hidden), lstm_kernel=args.lstm_kernel,
+                         cache_dir=args.cache or '')
     result = train(args.root, args.out, config, init=args.init, resume=args.resume)
     print(f'best validation loss {result["best_val_loss"]:.4f} after {result["epochs_run"]} '
           f'epochs: {result["best"]}')
     return 0
+
+
+def _widths(text):
+    """
+    Parse ConvLSTM widths.
+
+    :param text: comma-separated positive integers, or ``None``
+    :returns: a tuple of ints, or ``None``
+    :raises ValueError: when an entry is not a positive integer
+    """
+    if text is None:
+        return None
+    try:
+        widths = tuple(int(part) for part in text.split(','))
+    except ValueError:
+        raise ValueError(f'--lstm-hidden must be comma-separated integers, got {text!r}') from None
+    if not widths or min(widths) < 1:
+        raise ValueError(f'--lstm-hidden widths must be positive, got {text!r}')
+    return widths
 
 
 def cmd_eval(args):
@@ -335,6 +385,15 @@ def build_parser():
     info.add_argument('--json', action='store_true', help='print JSON')
     info.set_defaults(func=cmd_info)
 
+    anchors = verbs.add_parser('anchors', help='fit anchor priors to a dataset (k-means, IoU)')
+    anchors.add_argument('root', help='a PIE-layout dataset')
+    anchors.add_argument('--config', default='edge', choices=('paper', 'edge'),
+                         help='whose grid the anchors are measured in (edge)')
+    anchors.add_argument('--k', type=int, default=5, help='anchors (5)')
+    anchors.add_argument('--split', default='train', choices=('train', 'val', 'test'))
+    anchors.add_argument('--seed', type=int, default=0)
+    anchors.set_defaults(func=cmd_anchors)
+
     synth = verbs.add_parser('synth', help='write a synthetic mini-PIE dataset')
     synth.add_argument('out', help='the output root (new or empty)')
     synth.add_argument('--videos', type=int, default=12, help='videos over set01..06 (12)')
@@ -373,6 +432,10 @@ def build_parser():
     train.add_argument('--layer', type=int, help='tapped conv layer (default: as --init, or 18)')
     train.add_argument('--steps-per-epoch', type=int, default=0, help='cap (0: all)')
     train.add_argument('--val-samples', type=int, default=0, help='cap (0: all)')
+    train.add_argument('--schedule', default='constant', choices=('constant', 'cosine'),
+                       help='learning rate: constant, or cosine decay to 0 (constant)')
+    train.add_argument('--lstm-hidden', help='a fresh ConvLSTM head of these widths, e.g. 32,32')
+    train.add_argument('--lstm-kernel', type=int, help='a fresh ConvLSTM head of this kernel')
     train.add_argument('--device', default='cpu')
     train.add_argument('--cache', help='frame cache directory (~/.cache/pedmtl_ros)')
     train.set_defaults(func=cmd_train)

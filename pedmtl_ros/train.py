@@ -36,6 +36,7 @@ from pedmtl_ros.progress import Progress
 import torch
 
 MODES = ('detector', 'auxiliary', 'multitask')
+SCHEDULES = ('constant', 'cosine')
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,11 @@ class TrainConfig:
     :param steps_per_epoch: cap on steps per epoch (0: every sample once)
     :param val_samples: cap on validation samples (0: all)
     :param intent_weight: weight of the intention loss in multitask mode
+    :param schedule: ``constant`` learning rate, or ``cosine`` decay to 0 over the run's
+        steps
+    :param lstm_hidden: ConvLSTM widths of a fresh head (``None``: the init checkpoint's or
+        the preset's)
+    :param lstm_kernel: ConvLSTM kernel of a fresh head (``None``: as ``lstm_hidden``)
     :param device: ``cpu`` or ``cuda``
     :param cache_dir: where decoded frames are cached
     """
@@ -74,6 +80,9 @@ class TrainConfig:
     steps_per_epoch: int = 0
     val_samples: int = 0
     intent_weight: float = 1.0
+    schedule: str = 'constant'
+    lstm_hidden: tuple = None
+    lstm_kernel: int = None
     device: str = 'cpu'
     cache_dir: str = ''
 
@@ -81,10 +90,14 @@ class TrainConfig:
         """
         Check the values.
 
-        :raises ValueError: for an unknown mode or a non-positive size
+        :raises ValueError: for an unknown mode or schedule, or a non-positive size
         """
         if self.mode not in MODES:
             raise ValueError(f'mode must be one of {MODES}, got {self.mode!r}')
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f'schedule must be one of {SCHEDULES}, got {self.schedule!r}')
+        if self.lstm_hidden is not None:
+            object.__setattr__(self, 'lstm_hidden', tuple(int(h) for h in self.lstm_hidden))
         if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
             raise ValueError('epochs, batch_size and lr must be positive')
         frame_step(self.fps)
@@ -98,6 +111,19 @@ def default_cache_dir():
     """
     base = os.environ.get('XDG_CACHE_HOME') or Path.home() / '.cache'
     return Path(base) / 'pedmtl_ros'
+
+
+def learning_rate(config, progress):
+    """
+    Give the learning rate at a point of the run.
+
+    :param config: a :class:`TrainConfig`
+    :param progress: epochs done, fractional (``epoch + step / steps``)
+    :returns: ``config.lr``, or for ``cosine`` ``lr * (1 + cos(pi * progress / epochs)) / 2``
+    """
+    if config.schedule == 'constant':
+        return config.lr
+    return config.lr * 0.5 * (1.0 + math.cos(math.pi * progress / config.epochs))
 
 
 def _targets(video, frame, flip):
@@ -164,6 +190,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     start_epoch, rows, best = 0, [], math.inf
+    head = {key: getattr(config, key) for key in ('tap_layer', 'lstm_hidden', 'lstm_kernel')
+            if getattr(config, key) is not None}
     if resume:
         loaded = load_checkpoint(resume)
         model = loaded['model']
@@ -172,15 +200,17 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
         best = loaded['extra']['best_val_loss']
     elif init:
         model = load_checkpoint(init)['model']
-        if config.tap_layer is not None and model.config.tap_layer != config.tap_layer:
-            # the same detector, tapped elsewhere: a fresh head on the new layer's channels
-            tapped = MultitaskNet(replace(model.config, tap_layer=config.tap_layer))
-            tapped.detector.load_state_dict(model.detector.state_dict())
-            model = tapped
+        changes = {key: value for key, value in head.items()
+                   if getattr(model.config, key) != value}
+        if changes:
+            # the same detector, tapped elsewhere or with another head: a fresh head
+            fresh = MultitaskNet(replace(model.config, **changes))
+            fresh.detector.load_state_dict(model.detector.state_dict())
+            model = fresh
     elif config.mode == 'auxiliary':
         raise ValueError('auxiliary training freezes a trained detector: pass --init CK')
     else:
-        model = MultitaskNet(preset(config.preset, tap_layer=config.tap_layer or 18))
+        model = MultitaskNet(preset(config.preset, **{'tap_layer': 18, **head}))
     model.to(device)
     if config.mode == 'auxiliary':
         model.freeze_detector()
@@ -293,7 +323,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
             model.freeze_detector()
         bar = Progress(f'epoch {epoch + 1}/{config.epochs}', len(batches)) if rank == 0 else None
         losses = []
-        for indices in batches:
+        for index, indices in enumerate(batches):
+            for group in optimizer.param_groups:
+                group['lr'] = learning_rate(config, epoch + index / len(batches))
             loss, _ = batch_loss([samples['train'][i] for i in indices], 'train', epoch_rng)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -306,7 +338,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
             bar.close()
         val_loss = evaluate_split('val')
         row = {'epoch': epoch + 1, 'train_loss': float(np.mean(losses)), 'val_loss': val_loss,
-               'lr': config.lr}
+               'lr': learning_rate(config, epoch)}
         rows.append(row)
         improved = val_loss < best
         best = min(best, val_loss)

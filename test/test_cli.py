@@ -127,3 +127,19 @@ def test_installed_console_script_runs(tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert '256x11x20  conv 18  <- tap' in run.stdout
+
+
+def test_anchors_fits_the_train_split(capsys, tmp_path):
+    from pedmtl_ros.data.synthetic import generate, SynthConfig
+    generate(tmp_path / 'mini', SynthConfig(videos=2, seconds=1.0, width=192, height=128,
+                                            seed=5, sets=('set01',)))
+    code, out, _ = _run(capsys, 'anchors', tmp_path / 'mini', '--k', 3)
+    assert code == 0
+    line = out.splitlines()[-1]
+    assert line.startswith('anchors = ')
+    pairs = [float(v) for v in line[len('anchors = '):].replace(' ', '').split(',')]
+    assert len(pairs) == 6 and min(pairs) > 0
+    areas = [pairs[i] * pairs[i + 1] for i in range(0, 6, 2)]
+    assert areas == sorted(areas)
+    code, _, err = _run(capsys, 'anchors', tmp_path / 'mini', '--split', 'val')
+    assert code == 2 and 'no val boxes' in err and len(err.strip().splitlines()) == 1

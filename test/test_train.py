@@ -4,7 +4,7 @@ from conftest import tiny_config
 from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
 from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.model.multitask import MultitaskNet
-from pedmtl_ros.train import train, TrainConfig
+from pedmtl_ros.train import learning_rate, train, TrainConfig
 import pytest
 import torch
 
@@ -68,7 +68,7 @@ def test_train_checkpoint_reloads_identically(tiny_set, tmp_path):
 
 
 def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path):
-    _, full, _ = _run(tiny_set, tmp_path, 'full', epochs=3)
+    _, full, _ = _run(tiny_set, tmp_path, 'full', epochs=3, schedule='cosine')
 
     def killed_after_epoch_2(line):
         if line.startswith('epoch 2:'):
@@ -76,7 +76,7 @@ def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path):
 
     root, init, cache = tiny_set
     config = TrainConfig(mode='detector', epochs=3, batch_size=4, lr=3e-3, steps_per_epoch=6,
-                         val_samples=8, cache_dir=str(cache), patience=10)
+                         val_samples=8, cache_dir=str(cache), patience=10, schedule='cosine')
     with pytest.raises(KeyboardInterrupt):
         train(root, tmp_path / 'part', config, init=str(init), log=killed_after_epoch_2)
     assert load_checkpoint(tmp_path / 'part' / 'last.safetensors')['extra']['epoch'] == 1
@@ -90,6 +90,26 @@ def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path):
                                    msg=key)
 
 
+def test_train_auxiliary_builds_requested_head(tiny_set, tmp_path):
+    _, init, _ = tiny_set
+    _, last, _ = _run(tiny_set, tmp_path, 'head', mode='auxiliary', epochs=1,
+                      lstm_hidden=[8, 4], lstm_kernel=1)
+    assert last['model'].config.lstm_hidden == (8, 4)
+    assert last['model'].config.lstm_kernel == 1
+    before = load_checkpoint(init)['model'].detector.state_dict()
+    for key, value in last['model'].detector.state_dict().items():
+        assert torch.equal(before[key], value), key
+
+
+def test_learning_rate_cosine_decays_to_zero():
+    cosine = TrainConfig(mode='detector', epochs=4, lr=0.01, schedule='cosine')
+    assert learning_rate(cosine, 0) == pytest.approx(0.01)
+    assert learning_rate(cosine, 2) == pytest.approx(0.005)
+    assert learning_rate(cosine, 4) == pytest.approx(0.0, abs=1e-12)
+    assert learning_rate(cosine, 1) > learning_rate(cosine, 3)
+    assert learning_rate(TrainConfig(mode='detector', lr=0.01), 3.5) == 0.01
+
+
 def test_train_auxiliary_needs_init(tiny_set, tmp_path):
     root, _, _ = tiny_set
     with pytest.raises(ValueError, match='pass --init'):
@@ -99,5 +119,7 @@ def test_train_auxiliary_needs_init(tiny_set, tmp_path):
 def test_train_config_validates():
     with pytest.raises(ValueError, match='mode must be one of'):
         TrainConfig(mode='sequential')
+    with pytest.raises(ValueError, match='schedule must be one of'):
+        TrainConfig(mode='detector', schedule='step')
     with pytest.raises(ValueError, match='fps must divide'):
         TrainConfig(mode='detector', fps=7.0)
