@@ -297,6 +297,22 @@ def cmd_eval(args):
     return 0
 
 
+def cmd_soak(args):
+    """
+    Run ``pedmtl soak``: the node under a looped stream, memory and latency recorded.
+
+    :param args: parsed arguments
+    :returns: 0 when every bar held, 1 when one failed
+    """
+    from pedmtl_ros.ros.demo import format_summary
+    from pedmtl_ros.ros.soak import run_soak
+    summary = run_soak(args.bag, args.out, args.seconds, args.rate, args.warmup,
+                       args.checkpoint)
+    print(format_summary(summary, 'soak summary'))
+    print(f'wrote {Path(args.out) / "soak.json"} and {Path(args.out) / "soak.png"}')
+    return 0 if summary['passed'] else 1
+
+
 def cmd_demo(args):
     """
     Run ``pedmtl demo``: detector_node on the demo bag, a planner subscriber, a summary.
@@ -459,6 +475,15 @@ def build_parser():
     demo.add_argument('--rate', type=float, default=1.0, help='playback speed (1.0)')
     demo.add_argument('--quiet', action='store_true', help='print only the summary')
     demo.set_defaults(func=cmd_demo)
+
+    soak = verbs.add_parser('soak', help='detector_node on a looped stream: RSS and latency')
+    soak.add_argument('bag', nargs='?', default='bags/pedmtl_demo', help='the bag directory')
+    soak.add_argument('--seconds', type=float, default=600.0, help='duration (600)')
+    soak.add_argument('--rate', type=float, default=30.0, help='images per second (30)')
+    soak.add_argument('--warmup', type=float, help='seconds not judged (10%%, at least 5)')
+    soak.add_argument('--out', default='out', help='where soak.json and soak.png go (out/)')
+    soak.add_argument('--checkpoint', help='default: the shipped demo weights')
+    soak.set_defaults(func=cmd_soak)
 
     bench = verbs.add_parser('bench', help='latency of single shot against sequential')
     bench.add_argument('--config', default='edge', choices=('paper', 'edge'))

@@ -269,3 +269,105 @@ def test_readme_parameter_table_matches_declared():
     assert [r[0] for r in rows] == list(PARAMETERS)
     for name, default, description in rows:
         assert description.strip() == PARAMETERS[name][1]
+
+
+def _diagnostics(harness):
+    from diagnostic_msgs.msg import DiagnosticArray
+    received = []
+    harness.node.create_subscription(DiagnosticArray, '/diagnostics', received.append, 10)
+    return received
+
+
+def _intents(clouds):
+    return [cloud_to_table(c)['intent'] for c in clouds]
+
+
+def test_detector_node_camera_stop_then_resume_refills_window(run):
+    _, harness, log = run(stale_after_s=0.5)
+    diagnostics = _diagnostics(harness)
+    first = [700.0 + i / FPS for i in range(SEQ + 2)]
+    _send(harness, first)
+    assert harness.wait_for(lambda: len(harness.clouds) == len(first), 20), log.read_text()
+    assert all(((t == 0) | (t == 1)).all() for t in _intents(harness.clouds[SEQ - 1:]))
+    # the camera stops: diagnostics turn stale while nothing arrives
+    assert harness.wait_for(lambda: any(s.message == 'stale input' for d in diagnostics
+                                        for s in d.status), 10)
+    stale_seen = len(diagnostics)
+    harness.clouds.clear()
+    resumed = [first[-1] + 5.0 + i / FPS for i in range(2 * SEQ + 2)]
+    _send(harness, resumed, pause=0.25)  # 2.5 s of frames: diagnostics tick meanwhile
+    assert harness.wait_for(lambda: len(harness.clouds) == len(resumed), 20), log.read_text()
+    intents = _intents(harness.clouds)
+    assert all((t == 255).all() for t in intents[:SEQ - 1])
+    assert all(((t == 0) | (t == 1)).all() for t in intents[SEQ - 1:])
+    assert 'window reset: gap of 5.' in log.read_text()
+    assert any(s.message == 'ok' for d in diagnostics[stale_seen:] for s in d.status)
+
+
+def test_detector_node_reports_incompatible_qos_once(run):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    process, harness, log = run(reliability='reliable')
+    best_effort = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+    for _ in range(2):  # two incompatible publishers, one report
+        publisher = harness.node.create_publisher(Image, '/camera/image_raw', best_effort)
+        assert harness.wait_for(lambda: 'incompatible QoS' in log.read_text(), 20), \
+            log.read_text()
+        harness.spin(1.0)
+        harness.node.destroy_publisher(publisher)
+    text = log.read_text()
+    assert text.count('incompatible QoS') == 1, text
+    assert 'set -p reliability:=best_effort' in text
+    _send(harness, [800.0, 800.1])  # the compatible publisher still gets through
+    assert harness.wait_for(lambda: len(harness.clouds) == 2, 20), text
+    assert process.poll() is None
+
+
+def test_detector_node_keeps_checkpoint_replaced_while_running(run, checkpoint, tmp_path):
+    import shutil
+    copy = tmp_path / 'replaced.safetensors'
+    shutil.copy(checkpoint, copy)
+    process, harness, log = run(checkpoint=copy)
+    columns = ('u_min', 'v_min', 'u_max', 'v_max', 'score')
+
+    def boxes():
+        return [np.stack([cloud_to_table(c)[k] for k in columns]) for c in harness.clouds]
+
+    _send(harness, [900.0 + i / FPS for i in range(3)])
+    assert harness.wait_for(lambda: len(harness.clouds) == 3, 20), log.read_text()
+    before = boxes()
+    copy.write_bytes(b'not a checkpoint any more')
+    harness.clouds.clear()
+    _send(harness, [900.3 + i / FPS for i in range(3)])  # the same images, later stamps
+    assert harness.wait_for(lambda: len(harness.clouds) == 3, 20), log.read_text()
+    for a, b in zip(before, boxes()):
+        np.testing.assert_array_equal(a, b)
+    assert process.poll() is None
+    assert 'error' not in log.read_text().lower()
+
+
+def test_detector_node_sigterm_during_inference_exits_zero(run):
+    # the shipped edge weights at 640x360 take tens of ms per frame: SIGTERM lands mid-frame
+    from pedmtl_ros.checkpoint import default_checkpoint
+    process, harness, log = run(checkpoint=default_checkpoint(), processing_rate=30.0)
+    big = [rgb_to_image(_image(i, (360, 640)), make_header(1000.0 + i / 30, 'camera'))
+           for i in range(40)]
+    for msg in big[:20]:
+        harness.image_pub.publish(msg)
+        harness.spin(1 / 30)
+    assert harness.wait_for(lambda: len(harness.clouds) >= 3, 30), log.read_text()
+    for msg in big[20:23]:
+        harness.image_pub.publish(msg)
+        harness.spin(0.005)
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(timeout=20) == 0
+    assert 'Traceback' not in log.read_text()
+
+
+def test_incompatible_qos_message_names_policy_and_fix():
+    from pedmtl_ros.ros.detector_node import incompatible_qos_message
+    from rclpy.qos import QoSPolicyKind
+    reliable = incompatible_qos_message('/cam', QoSPolicyKind.RELIABILITY, 'reliable')
+    assert 'incompatible QoS on /cam' in reliable and 'reliability:=best_effort' in reliable
+    other = incompatible_qos_message('/cam', int(QoSPolicyKind.DEADLINE), 'best_effort')
+    assert 'deadline policy' in other and 'ros2 topic info -v /cam' in other
+    assert '\n' not in reliable + other

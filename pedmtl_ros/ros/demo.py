@@ -30,12 +30,62 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, PointCloud2
 
 
-def _node_command():
+def launch_node(params):
+    """
+    Start ``detector_node`` (the installed executable beside this one, else the module).
+
+    :param params: ``{name: value}`` passed as ``-p name:=value``
+    :returns: ``(process, log)``: the ``Popen`` and a list that collects its output lines
+    """
     here = Path(sys.argv[0]).resolve().parent
     candidate = here / 'detector_node'
-    if candidate.is_file():
-        return [str(candidate)]
-    return [sys.executable, '-m', 'pedmtl_ros.ros.detector_node']
+    command = ([str(candidate)] if candidate.is_file() else
+               [sys.executable, '-m', 'pedmtl_ros.ros.detector_node'])
+    command += ['--ros-args'] + [arg for name, value in params.items()
+                                 for arg in ('-p', f'{name}:={value}')]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True)
+    log = []
+    threading.Thread(target=lambda: log.extend(process.stdout), daemon=True).start()
+    return process, log
+
+
+def stop_node(process, timeout=20.0):
+    """
+    Stop a node with SIGTERM (SIGKILL after ``timeout``).
+
+    :param process: the ``Popen``
+    :param timeout: seconds to wait for a clean exit
+    """
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def wait_for_node(executor, node, image_pub, process, lines, startup_s):
+    """
+    Spin until the node subscribes to the images and publishes intent.
+
+    :param executor: the executor spinning our node
+    :param node: our rclpy node
+    :param image_pub: our image publisher
+    :param process: the node's ``Popen``
+    :param lines: the node's output lines (for the error)
+    :param startup_s: seconds to wait
+    :raises InputError: when the node exits or does not connect in time
+    """
+    deadline = time.monotonic() + startup_s
+    while image_pub.get_subscription_count() == 0 or \
+            node.count_publishers('/pedestrians/intent') == 0:
+        if process.poll() is not None or time.monotonic() > deadline:
+            raise InputError('detector_node', 'did not start: ' +
+                             (''.join(lines).strip().splitlines() or ['no output'])[-1])
+        executor.spin_once(timeout_sec=0.05)
+    executor.spin_once(timeout_sec=0.5)
 
 
 def _row_text(row):
@@ -129,14 +179,10 @@ def run_demo(bag, out_dir, checkpoint=None, rate=1.0, quiet=False, startup_s=90.
     image_topic = next(t for t in types if t.startswith('/camera/image_raw'))
     compressed = image_topic.endswith('/compressed')
     domain = int(os.environ.get('ROS_DOMAIN_ID', '0'))
-    params = ['-p', f'transport:={"compressed" if compressed else "raw"}',
-              '-p', 'reliability:=reliable']
+    params = {'transport': 'compressed' if compressed else 'raw', 'reliability': 'reliable'}
     if checkpoint:
-        params += ['-p', f'checkpoint:={checkpoint}']
-    node = subprocess.Popen(_node_command() + ['--ros-args'] + params,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    node_log = []
-    threading.Thread(target=lambda: node_log.extend(node.stdout), daemon=True).start()
+        params['checkpoint'] = checkpoint
+    node, node_log = launch_node(params)
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
     demo = rclpy.create_node('pedmtl_demo_planner', context=context)
@@ -166,15 +212,7 @@ def run_demo(bag, out_dir, checkpoint=None, rate=1.0, quiet=False, startup_s=90.
                   for topic, kind in types.items() if topic != TRUTH_TOPIC}
     sent = {}
     try:
-        deadline = time.monotonic() + startup_s
-        image_pub = publishers[image_topic]
-        while image_pub.get_subscription_count() == 0 or \
-                demo.count_publishers('/pedestrians/intent') == 0:
-            if node.poll() is not None or time.monotonic() > deadline:
-                raise InputError('detector_node', 'did not start: ' +
-                                 (''.join(node_log).strip().splitlines() or ['no output'])[-1])
-            executor.spin_once(timeout_sec=0.05)
-        executor.spin_once(timeout_sec=0.5)
+        wait_for_node(executor, demo, publishers[image_topic], node, node_log, startup_s)
         start = time.monotonic()
         first = raw[0][1]
         for topic, timestamp, data in raw:
@@ -190,12 +228,7 @@ def run_demo(bag, out_dir, checkpoint=None, rate=1.0, quiet=False, startup_s=90.
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.05)
     finally:
-        if node.poll() is None:
-            node.send_signal(signal.SIGTERM)
-            try:
-                node.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                node.kill()
+        stop_node(node)
         executor.shutdown()
         demo.destroy_node()
         rclpy.shutdown(context=context)
@@ -214,13 +247,14 @@ def run_demo(bag, out_dir, checkpoint=None, rate=1.0, quiet=False, startup_s=90.
     return summary
 
 
-def format_summary(summary):
+def format_summary(summary, title='demo summary'):
     """
-    Render the demo summary.
+    Render a summary dict, one ``key: value`` line each.
 
-    :param summary: the dict of :func:`summarize`
+    :param summary: the dict of :func:`summarize` (or of the soak)
+    :param title: the first line
     :returns: a multi-line string
     """
     def fmt(value):
         return f'{value:.3f}' if isinstance(value, float) else str(value)
-    return '\n'.join(['demo summary'] + [f'  {k}: {fmt(v)}' for k, v in summary.items()])
+    return '\n'.join([title] + [f'  {k}: {fmt(v)}' for k, v in summary.items()])

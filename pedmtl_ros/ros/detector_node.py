@@ -28,10 +28,11 @@ from pedmtl_ros.tracking import IoUTracker
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
 import rclpy
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
-                       ReliabilityPolicy)
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data,
+                       QoSPolicyKind, QoSProfile, ReliabilityPolicy)
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -162,11 +163,12 @@ class DetectorNode(Node):
             reliability=(ReliabilityPolicy.RELIABLE if p['reliability'] == 'reliable'
                          else ReliabilityPolicy.BEST_EFFORT),
             durability=DurabilityPolicy.VOLATILE)
-        if p['transport'] == 'compressed':
-            self.create_subscription(CompressedImage, p['input_topic'] + '/compressed',
-                                     self.on_image, input_qos)
-        else:
-            self.create_subscription(Image, p['input_topic'], self.on_image, input_qos)
+        self._qos_reported = False
+        events = SubscriptionEventCallbacks(incompatible_qos=self.on_incompatible_qos)
+        kind, topic = ((CompressedImage, p['input_topic'] + '/compressed')
+                       if p['transport'] == 'compressed' else (Image, p['input_topic']))
+        self.create_subscription(kind, topic, self.on_image, input_qos, event_callbacks=events)
+        self.input_topic = topic
         if p['camera_info_topic']:
             self.create_subscription(CameraInfo, p['camera_info_topic'], self.on_camera_info,
                                      qos_profile_sensor_data)
@@ -195,6 +197,18 @@ class DetectorNode(Node):
             self.slot.put(msg)
         else:
             self.stats['skipped'] += 1
+
+    def on_incompatible_qos(self, event):
+        """
+        Report, once, a publisher whose QoS cannot reach the image subscription.
+
+        :param event: ``rmw_requested_qos_incompatible_event_status_t``
+        """
+        if self._qos_reported:
+            return
+        self._qos_reported = True
+        self.get_logger().error(incompatible_qos_message(
+            self.input_topic, event.last_policy_kind, self.params['reliability']))
 
     def on_camera_info(self, msg):
         """
@@ -324,6 +338,30 @@ class DetectorNode(Node):
         self._running = False
         self._worker.join(timeout=5.0)
         self.engine.close()
+
+
+def incompatible_qos_message(topic, policy, reliability):
+    """
+    Explain a QoS mismatch on the image topic, with what to change.
+
+    :param topic: the image topic
+    :param policy: the ``QoSPolicyKind`` that failed (or its integer value)
+    :param reliability: the node's ``reliability`` parameter
+    :returns: one line
+    """
+    try:
+        name = QoSPolicyKind(policy).name
+    except ValueError:
+        name = str(policy)
+    if name == 'RELIABILITY' and reliability == 'reliable':
+        hint = ('the publisher offers best_effort and this node asks reliable: '
+                'set -p reliability:=best_effort')
+    else:
+        hint = (f'the {name.lower()} policy of the publisher cannot serve this subscription '
+                f'(volatile, keep last 1, {reliability}); check it with '
+                f'`ros2 topic info -v {topic}`')
+    return (f'incompatible QoS on {topic}: no images will arrive from that publisher; {hint} '
+            '(reported once)')
 
 
 def annotate(rgb, table):

@@ -1,0 +1,281 @@
+"""
+``pedmtl soak``: ``detector_node`` under a steady camera stream for minutes, measured.
+
+The bag's images are replayed in a loop at a fixed rate and restamped with the current time,
+as a camera that never stops would stamp them. Every second the soak records the node's
+resident memory (``/proc/PID/status``), the frames sent and the clouds received, and the
+pipeline latency of each cloud (its arrival time minus its image stamp). At the end it judges
+three bars and writes ``soak.json`` and ``soak.png``:
+
+- memory: the resident set after warm-up grows by less than 5%;
+- latency: the p95 of the last third of the run is within 1.2x that of the first third
+  (after warm-up), i.e. no queue builds up;
+- the node is still running and exits 0 on SIGTERM.
+"""
+
+import json
+import math
+from pathlib import Path
+import tempfile
+import time
+
+import cv2
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
+from pedmtl_ros.errors import InputError
+from pedmtl_ros.plotting import line_plot
+from pedmtl_ros.ros.conversions import stamp_to_seconds
+from pedmtl_ros.ros.demo import launch_node, stop_node, wait_for_node
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import CompressedImage, Image, PointCloud2
+
+RSS_GROWTH_BAR = 0.05
+DRIFT_BAR = 1.2
+
+
+def rss_mb(pid):
+    """
+    Read a process's resident set size.
+
+    :param pid: the process id
+    :returns: megabytes (MiB), or NaN when the process is gone
+    """
+    try:
+        with open(f'/proc/{pid}/status', encoding='ascii') as handle:
+            for line in handle:
+                if line.startswith('VmRSS:'):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError):
+        pass
+    return math.nan
+
+
+def rss_growth(times, rss, warmup_s):
+    """
+    Measure memory growth after warm-up.
+
+    :param times: ``[S]`` seconds since the start
+    :param rss: ``[S]`` resident set sizes
+    :param warmup_s: seconds to ignore at the start
+    :returns: ``(baseline, final, growth)``: the median of the first 10% of samples after
+        warm-up, the median of the last 10%, and ``final / baseline - 1``
+    :raises ValueError: when fewer than 2 samples follow the warm-up
+    """
+    times, rss = np.asarray(times, float), np.asarray(rss, float)
+    kept = rss[(times >= warmup_s) & np.isfinite(rss)]
+    if len(kept) < 2:
+        raise ValueError(f'{len(kept)} memory samples after a {warmup_s:g} s warm-up; need 2')
+    tenth = max(1, len(kept) // 10)
+    baseline, final = float(np.median(kept[:tenth])), float(np.median(kept[-tenth:]))
+    return baseline, final, final / baseline - 1.0
+
+
+def latency_drift(times, latencies, warmup_s):
+    """
+    Compare the latency p95 of the last third of the run with the first third.
+
+    :param times: ``[L]`` arrival times (seconds since the start)
+    :param latencies: ``[L]`` latencies in ms
+    :param warmup_s: seconds to ignore at the start
+    :returns: ``(first_p95, last_p95, ratio)``
+    :raises ValueError: when a third holds no latency
+    """
+    times, latencies = np.asarray(times, float), np.asarray(latencies, float)
+    keep = times >= warmup_s
+    times, latencies = times[keep], latencies[keep]
+    if not len(times):
+        raise ValueError(f'no output after a {warmup_s:g} s warm-up')
+    span = (times.max() - warmup_s) / 3.0
+    first = latencies[times < warmup_s + span]
+    last = latencies[times >= times.max() - span]
+    if not len(first) or not len(last):
+        raise ValueError('too few outputs to compare the first and last thirds')
+    a, b = float(np.percentile(first, 95)), float(np.percentile(last, 95))
+    return a, b, b / a
+
+
+def per_second(times, values, seconds, reducer):
+    """
+    Reduce values into one-second bins.
+
+    :param times: ``[L]`` seconds since the start
+    :param values: ``[L]``
+    :param seconds: the number of bins
+    :param reducer: ``array -> float`` (for example the p95)
+    :returns: ``[seconds]`` (NaN for empty bins)
+    """
+    times, values = np.asarray(times, float), np.asarray(values, float)
+    out = np.full(seconds, math.nan)
+    bins = np.floor(times).astype(int)
+    for second in range(seconds):
+        chosen = values[bins == second]
+        if len(chosen):
+            out[second] = reducer(chosen)
+    return out
+
+
+def _image_messages(bag):
+    from rosbags.rosbag2 import Reader
+    with Reader(bag) as reader:
+        images = [c for c in reader.connections if c.topic.startswith('/camera/image_raw')]
+        if not images:
+            raise InputError(str(bag), 'the bag holds no /camera/image_raw topic')
+        kind = CompressedImage if images[0].topic.endswith('/compressed') else Image
+        data = [bytes(raw) for _, _, raw in reader.messages(connections=images[:1])]
+    if not data:
+        raise InputError(str(bag), 'the bag holds no images')
+    return images[0].topic, kind, [deserialize_message(raw, kind) for raw in data]
+
+
+def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoint=None,
+             startup_s=90.0, log=print):
+    """
+    Run the soak and write ``soak.json`` and ``soak.png``.
+
+    :param bag: the bag whose images loop
+    :param out_dir: where the outputs go
+    :param seconds: how long to stream
+    :param rate_hz: images per second
+    :param warmup_s: seconds not judged at the start (default: 10% of the run, at least 5 s)
+    :param checkpoint: the node's checkpoint (default: the shipped demo weights)
+    :param startup_s: seconds to wait for the node
+    :param log: where a line per minute goes
+    :returns: the summary dict (also in ``soak.json``); ``passed`` says whether all bars held
+    :raises InputError: when the bag has no images or the node does not start
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    warmup_s = max(5.0, 0.1 * seconds) if warmup_s is None else warmup_s
+    topic, kind, images = _image_messages(bag)
+    params = {'transport': 'compressed' if kind is CompressedImage else 'raw'}
+    if checkpoint:
+        params['checkpoint'] = checkpoint
+    process, node_log = launch_node(params)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('pedmtl_soak', context=context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    arrivals, latencies, diagnostics = [], [], {}
+    start = [math.inf]
+
+    def on_intent(msg):
+        now = node.get_clock().now().nanoseconds * 1e-9
+        arrivals.append(time.monotonic() - start[0])
+        latencies.append((now - stamp_to_seconds(msg.header.stamp)) * 1e3)
+
+    def on_diagnostics(msg):
+        for status in msg.status:
+            if status.name.startswith('pedmtl_ros'):
+                diagnostics.update({kv.key: kv.value for kv in status.values})
+
+    node.create_subscription(PointCloud2, '/pedestrians/intent', on_intent,
+                             QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
+    publisher = node.create_publisher(kind, topic, QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+    samples = {'t': [], 'rss_mb': [], 'sent': []}
+    sent = 0
+    alive = True
+    try:
+        wait_for_node(executor, node, publisher, process, node_log, startup_s)
+        start[0] = time.monotonic()
+        next_sample = 0.0
+        while True:
+            elapsed = time.monotonic() - start[0]
+            if elapsed >= seconds:
+                break
+            if elapsed >= next_sample:
+                samples['t'].append(elapsed)
+                samples['rss_mb'].append(rss_mb(process.pid))
+                samples['sent'].append(sent)
+                if int(next_sample) % 60 == 0 and next_sample:
+                    log(f'soak {next_sample:.0f}/{seconds:.0f} s: rss '
+                        f'{samples["rss_mb"][-1]:.0f} MB, {sent} sent, '
+                        f'{len(arrivals)} clouds')
+                next_sample += 1.0
+            message = images[sent % len(images)]
+            message.header.stamp = node.get_clock().now().to_msg()
+            publisher.publish(message)
+            sent += 1
+            due = start[0] + sent / rate_hz
+            while time.monotonic() < due:
+                executor.spin_once(timeout_sec=max(0.0, min(0.005, due - time.monotonic())))
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        alive = process.poll() is None
+    finally:
+        stop_node(process)
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+    summary = summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s,
+                        diagnostics)
+    summary.update(node_alive_at_end=alive, node_exit_code=process.returncode)
+    summary['passed'] = bool(summary['rss_ok'] and summary['latency_ok'] and alive and
+                             process.returncode == 0)
+    seconds_run = len(samples['t'])
+    p95 = per_second(arrivals, latencies, seconds_run, lambda v: np.percentile(v, 95))
+    record = {'summary': summary, 'per_second': {
+        't': samples['t'], 'rss_mb': samples['rss_mb'], 'sent': samples['sent'],
+        'latency_p95_ms': [None if math.isnan(v) else v for v in p95.tolist()]}}
+    (out_dir / 'soak.json').write_text(json.dumps(record, indent=2))
+    plot_soak(out_dir / 'soak.png', samples['t'], samples['rss_mb'], p95)
+    return summary
+
+
+def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, diagnostics):
+    """
+    Judge a soak.
+
+    :param samples: ``{'t', 'rss_mb', 'sent'}`` lists, one entry per second
+    :param arrivals: seconds since the start of each cloud's arrival
+    :param latencies: each cloud's latency in ms
+    :param sent: images sent
+    :param seconds: the requested duration
+    :param rate_hz: the image rate
+    :param warmup_s: seconds not judged
+    :param diagnostics: the node's last diagnostics ``{key: value}``
+    :returns: a JSON-ready dict with the figures and ``rss_ok`` / ``latency_ok``
+    :raises ValueError: when the run is too short to judge
+    """
+    baseline, final, growth = rss_growth(samples['t'], samples['rss_mb'], warmup_s)
+    first, last, ratio = latency_drift(arrivals, latencies, warmup_s)
+    received = int(diagnostics.get('received', 0) or 0)
+    dropped = int(diagnostics.get('dropped', 0) or 0)
+    return {
+        'seconds': seconds, 'rate_hz': rate_hz, 'warmup_s': warmup_s, 'images_sent': sent,
+        'clouds_received': len(latencies),
+        'node_received_for_processing': received, 'node_dropped_busy': dropped,
+        'node_skipped_by_rate': int(diagnostics.get('skipped_by_rate', 0) or 0),
+        'drop_rate_busy': dropped / received if received else math.nan,
+        'output_fraction': len(latencies) / sent if sent else math.nan,
+        'rss_mb_baseline': baseline, 'rss_mb_final': final, 'rss_growth': growth,
+        'rss_mb_max': float(np.nanmax(samples['rss_mb'])),
+        'latency_ms_p50': float(np.percentile(latencies, 50)),
+        'latency_ms_p95': float(np.percentile(latencies, 95)),
+        'latency_p95_first_third_ms': first, 'latency_p95_last_third_ms': last,
+        'latency_drift': ratio,
+        'rss_ok': growth < RSS_GROWTH_BAR, 'latency_ok': ratio <= DRIFT_BAR}
+
+
+def plot_soak(path, times, rss, p95):
+    """
+    Plot memory and latency p95 over the run, one panel each, into one PNG.
+
+    :param path: the PNG
+    :param times: ``[S]`` seconds
+    :param rss: ``[S]`` MB
+    :param p95: ``[S]`` ms (NaN where no cloud arrived)
+    :returns: the path
+    """
+    with tempfile.TemporaryDirectory() as scratch:
+        top = line_plot(Path(scratch) / 'rss.png', {'node RSS': (times, rss)}, 'seconds', 'MB',
+                        'detector_node resident memory')
+        bottom = line_plot(Path(scratch) / 'p95.png', {'latency p95': (times, p95)},
+                           'seconds', 'ms', 'pipeline latency p95 per second')
+        cv2.imwrite(str(path), np.vstack([cv2.imread(str(top)), cv2.imread(str(bottom))]))
+    return path

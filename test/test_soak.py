@@ -1,0 +1,87 @@
+"""`pedmtl soak`: the memory and latency judgements, and a short run of the real node."""
+
+import json
+import math
+import os
+
+from conftest import tiny_config
+import cv2
+import numpy as np
+from pedmtl_ros.checkpoint import save_checkpoint
+from pedmtl_ros.data.bags import write_frames_bag
+from pedmtl_ros.model.multitask import MultitaskNet
+from pedmtl_ros.ros.soak import (latency_drift, per_second, plot_soak, rss_growth, rss_mb,
+                                 run_soak, summarize)
+import pytest
+import torch
+
+
+def test_rss_growth_ignores_warmup_and_compares_tenths():
+    times = np.arange(100.0)
+    rss = np.where(times < 10, 50.0, 100.0)
+    rss[-10:] = 104.0
+    baseline, final, growth = rss_growth(times, rss, warmup_s=10)
+    assert (baseline, final) == (100.0, 104.0)
+    assert growth == pytest.approx(0.04)
+    with pytest.raises(ValueError, match='memory samples after'):
+        rss_growth([0.0, 1.0], [1.0, 1.0], warmup_s=5)
+
+
+def test_latency_drift_compares_first_and_last_thirds():
+    times = np.linspace(0.0, 30.0, 301)
+    steady = latency_drift(times, np.full(301, 20.0), warmup_s=0)
+    assert steady == (20.0, 20.0, 1.0)
+    growing = latency_drift(times, 10.0 + times, warmup_s=0)  # a queue building up
+    assert growing[2] > 2.0
+    with pytest.raises(ValueError, match='no output after'):
+        latency_drift([1.0], [5.0], warmup_s=10)
+
+
+def test_per_second_bins_and_marks_empty_seconds():
+    out = per_second([0.1, 0.5, 2.2], [1.0, 3.0, 7.0], 4, np.max)
+    assert out[0] == 3.0 and out[2] == 7.0
+    assert math.isnan(out[1]) and math.isnan(out[3])
+
+
+def test_summarize_flags_memory_growth():
+    samples = {'t': list(range(20)), 'rss_mb': [100.0] * 10 + [120.0] * 10, 'sent': [0] * 20}
+    arrivals = np.linspace(0, 19, 100)
+    summary = summarize(samples, arrivals, np.full(100, 30.0), 600, 20, 30.0, 0.0,
+                        {'received': '200', 'dropped': '20'})
+    assert summary['rss_growth'] == pytest.approx(0.2)
+    assert not summary['rss_ok'] and summary['latency_ok']
+    assert summary['drop_rate_busy'] == pytest.approx(0.1)
+    assert summary['output_fraction'] == pytest.approx(100 / 600)
+
+
+def test_rss_mb_reads_this_process():
+    assert rss_mb(os.getpid()) > 1.0
+    assert math.isnan(rss_mb(2 ** 22 + 12345))  # above pid_max: no such process
+
+
+def test_plot_soak_writes_two_panels(tmp_path):
+    path = plot_soak(tmp_path / 'soak.png', [0, 1, 2], [10.0, 11.0, 11.0],
+                     np.array([5.0, math.nan, 6.0]))
+    image = cv2.imread(str(path))
+    assert image.shape[0] == 840 and image.shape[1] == 640
+
+
+def test_run_soak_streams_through_the_node(tmp_path, monkeypatch):
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(30 + os.getpid() % 10))
+    frames = [np.random.default_rng(i).integers(0, 256, (96, 160, 3), dtype=np.uint8)
+              for i in range(6)]
+    bag = tmp_path / 'bag'
+    write_frames_bag(bag, frames, progress=False)
+    torch.manual_seed(0)
+    checkpoint = tmp_path / 'tiny.safetensors'
+    save_checkpoint(checkpoint, MultitaskNet(tiny_config()), fps=10.0)
+    summary = run_soak(bag, tmp_path / 'out', seconds=6.0, rate_hz=30.0, warmup_s=1.0,
+                       checkpoint=checkpoint, log=lambda _: None)
+    assert summary['node_exit_code'] == 0 and summary['node_alive_at_end']
+    assert summary['images_sent'] == pytest.approx(180, abs=3)
+    assert summary['clouds_received'] > 30  # sampled at 10 fps for 6 s
+    record = json.loads((tmp_path / 'out' / 'soak.json').read_text())
+    assert record['summary']['images_sent'] == summary['images_sent']
+    assert len(record['per_second']['rss_mb']) == 6
+    assert all(v > 50 for v in record['per_second']['rss_mb'])
+    assert (tmp_path / 'out' / 'soak.png').is_file()
