@@ -146,3 +146,23 @@ def test_read_bag_rejects_corrupt_file(tmp_path, mini):
     mcap.write_bytes(mcap.read_bytes()[:200])
     with pytest.raises(InputError, match='unreadable bag'):
         bags.read_bag(out)
+
+
+def test_bag_sigkill_mid_write_leaves_no_bag_and_rerun_succeeds(tmp_path, mini):
+    import signal
+    import subprocess
+    import sys
+    import time
+    from conftest import REPO
+    out = tmp_path / 'killed_bag'
+    command = [sys.executable, '-m', 'pedmtl_ros.cli', 'bag', str(mini), str(out), '--quiet']
+    process = subprocess.Popen(command, cwd=REPO)
+    deadline = time.monotonic() + 60
+    while not any(p.stat().st_size > 0 for p in tmp_path.glob('.killed_bag.*/*/*.mcap')):
+        assert process.poll() is None and time.monotonic() < deadline, 'bag did not start'
+        time.sleep(0.01)
+    process.send_signal(signal.SIGKILL)  # no handler, no cleanup: as if the power went
+    process.wait(timeout=10)
+    assert not out.exists()
+    assert subprocess.run(command, cwd=REPO, timeout=120).returncode == 0
+    assert (out / 'metadata.yaml').is_file() and bags.read_bag(out)

@@ -1,5 +1,7 @@
 """Fuzzing (hypothesis): converters, readers and the bag reader fail only with one-line errors."""
 
+import os
+
 import cv2
 from hypothesis import given, HealthCheck, settings, strategies as st
 import numpy as np
@@ -11,7 +13,8 @@ from pedmtl_ros.ros.conversions import compressed_to_rgb, ENCODINGS, image_to_rg
 import pytest
 from sensor_msgs.msg import CompressedImage, Image
 
-FUZZ = settings(max_examples=150, deadline=None,
+# 150 cases per target in `make test`; PEDMTL_FUZZ_EXAMPLES=N runs a longer campaign
+FUZZ = settings(max_examples=int(os.environ.get('PEDMTL_FUZZ_EXAMPLES', '150')), deadline=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture])
 ENCODING = st.sampled_from(list(ENCODINGS) + ['16UC1', 'yuv422', '', 'BGR8', 'rgb8\x00'])
 
