@@ -141,9 +141,10 @@ class StreamingEngine:
         :param intent_threshold: ``p_cross`` at or above which intent is "crossing"
         :param parallel: run the two heads in parallel threads (``False``: one after the other)
         :param max_detections: the most detections kept per frame
-        :param optimize: run a copy of the model with batch norm folded into the convs, and
-            keep each frame's first-layer ConvLSTM input projection in a second ring so it is
-            computed once instead of ``T`` times (outputs equal the reference within 1e-4)
+        :param optimize: run a copy of the model with batch norm folded into the convs, in
+            channels-last memory format, and keep each frame's first-layer ConvLSTM input
+            projection in a second ring so it is computed once instead of ``T`` times
+            (outputs equal the reference within 1e-4)
         :raises ValueError: for a bad device or threshold
         """
         if not 0.0 <= intent_threshold <= 1.0:
@@ -155,6 +156,8 @@ class StreamingEngine:
             from pedmtl_ros.model.darknet import fuse_batchnorm
             model = copy.deepcopy(model)
             fuse_batchnorm(model)
+            # NHWC convolutions skip oneDNN's layout reorders: about 20% off the detector
+            model = model.to(memory_format=torch.channels_last)
         self.optimize = optimize
         self.model = model
         self.detector = model.detector
@@ -224,6 +227,8 @@ class StreamingEngine:
         with torch.inference_mode():
             start = time.perf_counter()
             x = preprocess(image, self.detector.input_size, self.device)
+            if self.optimize:
+                x = x.contiguous(memory_format=torch.channels_last)
             tap, cache = self.detector.trunk(x)
             self.ring.push(tap[0])
             timings['trunk'] = (start, time.perf_counter())

@@ -179,11 +179,15 @@ class MaxPoolLayer(nn.Module):
         oh, ow = self.out_size(h), self.out_size(w)
         s = self.stride
         if self.size == s and oh * s <= h and ow * s <= w:
-            # non-overlapping windows inside the image: a reshape and a max, several times
-            # faster on the CPU than max_pool2d (which also computes indices)
-            n, c = x.shape[:2]
-            x = x[..., :oh * s, :ow * s].reshape(n, c, oh, s, ow, s)
-            return x.amax(dim=(3, 5))
+            # non-overlapping windows inside the image: the elementwise max of the s * s
+            # strided views, about 8x faster on the CPU than max_pool2d or amax over a
+            # reshape (measured at 8x360x640, one thread: 1.3 ms against 10.9 and 15.3)
+            out = x[..., 0:oh * s:s, 0:ow * s:s]
+            for dy in range(s):
+                for dx in range(s):
+                    if dy or dx:
+                        out = torch.maximum(out, x[..., dy:oh * s:s, dx:ow * s:s])
+            return out
         before = self.padding // 2
         pads = []
         for n in (w, h):

@@ -63,9 +63,9 @@ PARAMETERS = {
     'processing_rate': (0.0, 'frames per second sampled by stamp; 0 = the training rate '
                              'of the checkpoint (other rates change what the window means)',
                         (0.0, 240.0)),
-    'optimize': (True, 'fold batch norm into the convs and compute the first ConvLSTM '
-                       'projection of each frame once (equal to the reference within 1e-4)',
-                 None),
+    'optimize': (True, 'fold batch norm into the convs, run them channels-last, and compute '
+                       'the first ConvLSTM projection of each frame once (equal to the '
+                       'reference within 1e-4)', None),
     'max_image_side': (8192, 'largest accepted image width or height', (1, 65536)),
     'warn_throttle_s': (5.0, 'seconds between repeated warnings of one kind', (0.0, 3600.0)),
     'stale_after_s': (1.0, 'seconds without input before diagnostics report stale input',
