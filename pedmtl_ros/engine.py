@@ -139,7 +139,8 @@ class StreamingEngine:
         :param conf_threshold: minimum detection score
         :param nms_threshold: NMS IoU threshold
         :param intent_threshold: ``p_cross`` at or above which intent is "crossing"
-        :param parallel: run the two heads in parallel threads (``False``: one after the other)
+        :param parallel: run the two heads in parallel threads, each with half the intra-op
+            threads (``False``: one after the other, each with all of them)
         :param max_detections: the most detections kept per frame
         :param optimize: run a copy of the model with batch norm folded into the convs, in
             channels-last memory format, and keep each frame's first-layer ConvLSTM input
@@ -171,7 +172,12 @@ class StreamingEngine:
         gate_shape = (model.intent.cells[0].input_conv.out_channels,) + tuple(self.detector.grid)
         self.gates = FeatureRing(model.config.seq_len, gate_shape, self.device) \
             if optimize else None
-        self.pool = ThreadPoolExecutor(2, thread_name_prefix='pedmtl-head') if parallel else None
+        # each head thread gets half the intra-op threads (OpenMP keeps the count per
+        # thread), so the two heads share the cores instead of oversubscribing them
+        self.head_threads = max(1, torch.get_num_threads() // 2)
+        self.pool = ThreadPoolExecutor(2, thread_name_prefix='pedmtl-head',
+                                       initializer=torch.set_num_threads,
+                                       initargs=(self.head_threads,)) if parallel else None
 
     def reset(self):
         """Empty the ring buffer: intention is unknown until it refills."""

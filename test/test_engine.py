@@ -154,3 +154,15 @@ def test_engine_optimized_path_equals_reference(tiny_model):
     assert all(layer.bn is None for layer in fast.model.modules()
                if hasattr(layer, 'bn'))
     assert any(getattr(layer, 'bn', None) is not None for layer in tiny_model.modules())
+
+
+def test_engine_head_threads_get_half_the_intra_op_threads(tiny_model):
+    before = torch.get_num_threads()
+    torch.set_num_threads(4)
+    try:
+        with StreamingEngine(tiny_model) as engine:
+            inside = {engine.pool.submit(torch.get_num_threads).result() for _ in range(8)}
+            assert engine.head_threads == 2 and inside == {2}
+            assert torch.get_num_threads() == 4  # the caller's own count is untouched
+    finally:
+        torch.set_num_threads(before)
