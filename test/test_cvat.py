@@ -49,6 +49,9 @@ def test_cvat_xml_round_trip(tmp_path):
     (lambda s: s.replace('<size>5</size>', ''), 'missing meta/task/size'),
     (lambda s: s.replace('xbr="11"', 'xbr="-5"'), 'xbr<xtl'),
     (lambda s: s.replace('xtl="1"', 'xtl="inf"'), 'not finite'),
+    # found by the fuzz campaign: a 20-digit frame number was cast to int64 silently
+    (lambda s: s.replace('frame="2"', 'frame="99999999999999999999"'), 'outside'),
+    (lambda s: s.replace('frame="2"', 'frame="-3"'), 'outside'),
 ])
 def test_read_cvat_rejects_bad_files(tmp_path, edit, message):
     path = tmp_path / 'bad.xml'

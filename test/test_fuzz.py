@@ -98,6 +98,7 @@ def _mutate(text, data):
 
 
 @FUZZ
+@pytest.mark.filterwarnings('error::RuntimeWarning')  # a silent bad cast is a failure too
 @given(data=st.data())
 def test_fuzz_annotation_readers(tmp_path, data):
     annt, attrs = tmp_path / 'v_annt.xml', tmp_path / 'v_attributes.xml'
@@ -119,6 +120,7 @@ def bag_bytes(tmp_path_factory):
 
 
 @FUZZ
+@pytest.mark.filterwarnings('error::RuntimeWarning')
 @given(cut=st.integers(0, 10**6), flips=st.lists(st.integers(0, 10**6), max_size=6),
        lie=st.booleans())
 def test_fuzz_bag_reader(tmp_path, bag_bytes, cut, flips, lie):

@@ -13,6 +13,9 @@ import xml.etree.ElementTree as ET
 import numpy as np
 from pedmtl_ros.errors import InputError
 
+# frame numbers beyond this are corrupt (a 60 fps video would run for a year)
+MAX_FRAME = 2 ** 31
+
 
 @dataclass
 class Track:
@@ -117,8 +120,8 @@ def read_cvat(path, labels=None):
     :param path: the ``.xml`` file
     :param labels: track labels to keep (``None`` keeps all)
     :returns: a :class:`CvatVideo`
-    :raises InputError: on a malformed file, a missing field, bad numbers, a box with
-        ``xbr < xtl`` or a track without an ``id``
+    :raises InputError: on a malformed file, a missing field, bad numbers, a frame number
+        outside ``[0, 2**31)``, a box with ``xbr < xtl`` or a track without an ``id``
     """
     path = Path(path)
     root = parse_xml(path)
@@ -143,6 +146,9 @@ def read_cvat(path, labels=None):
             row = (number(path, box, 'frame', int), number(path, box, 'xtl'),
                    number(path, box, 'ytl'), number(path, box, 'xbr'), number(path, box, 'ybr'),
                    int(box.get('occluded', '0') == '1'), int(box.get('keyframe', '0') == '1'))
+            if not 0 <= row[0] < MAX_FRAME:
+                raise InputError(str(path), f'{label} box frame {row[0]} is outside '
+                                            f'[0, {MAX_FRAME})')
             if row[3] < row[1] or row[4] < row[2]:
                 raise InputError(str(path), f'{label} box at frame {row[0]} has xbr<xtl or '
                                             'ybr<ytl')
