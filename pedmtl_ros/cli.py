@@ -137,27 +137,46 @@ def cmd_anchors(args):
     """
     Run ``pedmtl anchors``: fit anchor priors to a split's boxes.
 
+    Also prints, per class, the median box height and the mean best IoU with the fitted
+    anchors and with the anchors of the ``--config`` cfg.
+
     :param args: parsed arguments
     :returns: the exit code
     """
     import numpy as np
-    from pedmtl_ros.config import preset
+    from pedmtl_ros.config import PIE_CLASSES, preset
     from pedmtl_ros.data import pie
     from pedmtl_ros.data.frames import split_videos, video_targets
-    from pedmtl_ros.model.anchors import format_anchors, kmeans_anchors
+    from pedmtl_ros.model.anchors import format_anchors, kmeans_anchors, shape_iou
     from pedmtl_ros.model.yolov2 import YOLOv2
     dataset = pie.PieDataset(args.root)
-    grid_h, grid_w = YOLOv2(preset(args.config).cfg_text).grid
-    boxes = [t.boxes[f] for sv in split_videos(dataset, args.split)
-             for t in [video_targets(dataset, *sv)] for f in t.boxes]
+    detector = YOLOv2(preset(args.config).cfg_text)
+    grid_h, grid_w = detector.grid
+    boxes, labels, heights = [], [], []
+    for sv in split_videos(dataset, args.split):
+        targets = video_targets(dataset, *sv)
+        for frame in targets.boxes:
+            boxes.append(targets.boxes[frame])
+            labels.append(targets.labels[frame])
+            heights.append(targets.heights[frame] * 360.0 / targets.height)
     if not boxes:
         raise InputError(args.root, f'no {args.split} boxes to fit anchors to')
-    boxes = np.concatenate(boxes)
+    boxes, labels, heights = map(np.concatenate, (boxes, labels, heights))
     shapes = (boxes[:, 2:] - boxes[:, :2]) * np.array([grid_w, grid_h])
-    shapes = shapes[(shapes > 0).all(axis=1)]
+    keep = (shapes > 0).all(axis=1)
+    shapes, labels, heights = shapes[keep], labels[keep], heights[keep]
     anchors, mean_iou = kmeans_anchors(shapes, args.k, seed=args.seed)
-    print(f'{len(shapes)} {args.split} boxes, grid {grid_h}x{grid_w}, mean best IoU '
-          f'{mean_iou:.3f}')
+    print(f'{len(shapes)} {args.split} boxes, grid {grid_h}x{grid_w}; mean best IoU '
+          f'{mean_iou:.3f} with the fitted anchors, '
+          f'{shape_iou(shapes, detector.anchors).max(axis=1).mean():.3f} with the {args.config} cfg')
+    for c, name in enumerate(PIE_CLASSES):
+        mine = labels == c
+        if mine.any():
+            print(f'  {name}: {int(mine.sum())} boxes, median height '
+                  f'{np.median(heights[mine]):.1f} px at 360 rows, mean best IoU '
+                  f'{shape_iou(shapes[mine], anchors).max(axis=1).mean():.3f} fitted / '
+                  f'{shape_iou(shapes[mine], detector.anchors).max(axis=1).mean():.3f} '
+                  f'{args.config}')
     print(format_anchors(anchors))
     return 0
 
@@ -404,7 +423,7 @@ def build_parser():
     anchors = verbs.add_parser('anchors', help='fit anchor priors to a dataset (k-means, IoU)')
     anchors.add_argument('root', help='a PIE-layout dataset')
     anchors.add_argument('--config', default='edge', choices=('paper', 'edge'),
-                         help='whose grid the anchors are measured in (edge)')
+                         help='whose grid and anchors to compare with (edge)')
     anchors.add_argument('--k', type=int, default=5, help='anchors (5)')
     anchors.add_argument('--split', default='train', choices=('train', 'val', 'test'))
     anchors.add_argument('--seed', type=int, default=0)
