@@ -166,9 +166,9 @@ def cmd_anchors(args):
     keep = (shapes > 0).all(axis=1)
     shapes, labels, heights = shapes[keep], labels[keep], heights[keep]
     anchors, mean_iou = kmeans_anchors(shapes, args.k, seed=args.seed)
+    current = shape_iou(shapes, detector.anchors).max(axis=1).mean()
     print(f'{len(shapes)} {args.split} boxes, grid {grid_h}x{grid_w}; mean best IoU '
-          f'{mean_iou:.3f} with the fitted anchors, '
-          f'{shape_iou(shapes, detector.anchors).max(axis=1).mean():.3f} with the {args.config} cfg')
+          f'{mean_iou:.3f} with the fitted anchors, {current:.3f} with the {args.config} cfg')
     for c, name in enumerate(PIE_CLASSES):
         mine = labels == c
         if mine.any():
