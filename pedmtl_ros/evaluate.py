@@ -65,7 +65,8 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     :param progress: draw progress bars
     :returns: a JSON-ready dict: ``accuracy``, ``f1``, ``auc``, ``balanced_accuracy``,
         ``trivial_accuracy``, ``trivial_f1`` (the all-peds row), ``rows`` (each row's
-        metrics), ``map50`` (per class and ``mean``), ``roc`` (all-peds curve), and facts
+        metrics), ``map50`` (per class and ``mean``; fully occluded pedestrians are ignored
+        boxes, counted in ``map50_ignored_boxes``), ``roc`` (all-peds curve), and facts
     :raises InputError: when the split has no clips with annotations
     """
     from pedmtl_ros.train import default_cache_dir
@@ -84,6 +85,7 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     det_scores = {c: [] for c in range(num_classes)}
     det_hits = {c: [] for c in range(num_classes)}
     truth_count = dict.fromkeys(range(num_classes), 0)
+    ignored = 0  # fully occluded pedestrians: no detection needed, none punished
     # windows per row: (video, end frame, ped id, label)
     rows = {name: window_samples(dataset, videos, split, step, seq, min_height)
             for name, min_height in ROWS}
@@ -109,14 +111,18 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
                 found = detections_from_raw(raw[b:b + 1], model.detector,
                                             (video.height, video.width), conf_threshold, 0.45)
                 gt_px = gt * np.array([video.width, video.height] * 2)
+                hidden = video.hidden[frame]
+                ignored += int(hidden.sum())
                 for c in range(num_classes):
                     mine = (found.labels == c).cpu().numpy()
-                    truth = gt_px[video.labels[frame] == c]
+                    of_class = video.labels[frame] == c
+                    truth = gt_px[of_class & ~hidden]
                     truth_count[c] += len(truth)
                     scores = found.scores.cpu().numpy()[mine]
                     det_scores[c].extend(scores.tolist())
-                    det_hits[c].extend(match_detections(found.boxes.cpu().numpy()[mine], scores,
-                                                        truth).tolist())
+                    det_hits[c].extend(match_detections(
+                        found.boxes.cpu().numpy()[mine], scores, truth,
+                        ignore_boxes=gt_px[of_class & hidden]).tolist())
             if bar:
                 bar.update(x.shape[0])
         taps = torch.cat(taps)
@@ -161,6 +167,7 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     finite = [a for a in aps.values() if np.isfinite(a)]
     aps['mean'] = float(np.mean(finite)) if finite else float('nan')
     result['map50'] = aps
+    result['map50_ignored_boxes'] = ignored
     result['pedestrian_ap50'] = aps[PIE_CLASSES[ped_class]]
     return result
 

@@ -84,14 +84,17 @@ def average_precision(scores, matched, num_truth):
     Compute VOC all-point average precision.
 
     :param scores: ``[D]`` detection scores
-    :param matched: ``[D]`` 1 when the detection matched an unmatched ground truth
-    :param num_truth: the number of ground-truth boxes
+    :param matched: ``[D]`` 1 when the detection matched an unmatched ground truth, 0 for a
+        false positive, -1 for a detection of an ignored box (left out)
+    :param num_truth: the number of ground-truth boxes (ignored boxes not counted)
     :returns: AP in [0, 1], or NaN without ground truth
     """
     if num_truth == 0:
         return float('nan')
-    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind='stable')
-    hits = np.asarray(matched, dtype=np.float64)[order]
+    matched = np.asarray(matched, dtype=np.float64)
+    kept = matched >= 0
+    order = np.argsort(-np.asarray(scores, dtype=np.float64)[kept], kind='stable')
+    hits = matched[kept][order]
     tp = np.cumsum(hits)
     fp = np.cumsum(1 - hits)
     recall = tp / num_truth
@@ -104,27 +107,37 @@ def average_precision(scores, matched, num_truth):
     return float(((mrec[steps + 1] - mrec[steps]) * mpre[steps + 1]).sum())
 
 
-def match_detections(det_boxes, det_scores, gt_boxes, iou_threshold=0.5):
+def match_detections(det_boxes, det_scores, gt_boxes, iou_threshold=0.5, ignore_boxes=None):
     """
     Greedily match one image's detections of a class to its ground truth (VOC rule).
+
+    A detection that matches no ground truth but overlaps an ignored box (a fully occluded
+    pedestrian, as KITTI's DontCare) by ``iou_threshold`` is neither a hit nor a false
+    positive.
 
     :param det_boxes: ``[D, 4]`` xyxy
     :param det_scores: ``[D]``
     :param gt_boxes: ``[G, 4]`` xyxy
     :param iou_threshold: the IoU a match needs
-    :returns: ``[D]`` 0/1 in the order of ``det_boxes``
+    :param ignore_boxes: ``[I, 4]`` xyxy boxes that neither need a detection nor punish one
+    :returns: ``[D]`` 1 (hit), 0 (false positive) or -1 (ignored), in the order of
+        ``det_boxes``
     """
     from pedmtl_ros.tracking import iou_matrix
     det_boxes = np.asarray(det_boxes, dtype=np.float64).reshape(-1, 4)
     gt_boxes = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 4)
     matched = np.zeros(len(det_boxes), dtype=np.int64)
-    if not len(det_boxes) or not len(gt_boxes):
+    if not len(det_boxes):
         return matched
-    iou = iou_matrix(det_boxes, gt_boxes)
-    taken = np.zeros(len(gt_boxes), dtype=bool)
-    for d in np.argsort(-np.asarray(det_scores), kind='stable'):
-        best = int(np.argmax(np.where(taken, -1.0, iou[d])))
-        if not taken[best] and iou[d, best] >= iou_threshold:
-            taken[best] = True
-            matched[d] = 1
+    if len(gt_boxes):
+        iou = iou_matrix(det_boxes, gt_boxes)
+        taken = np.zeros(len(gt_boxes), dtype=bool)
+        for d in np.argsort(-np.asarray(det_scores), kind='stable'):
+            best = int(np.argmax(np.where(taken, -1.0, iou[d])))
+            if not taken[best] and iou[d, best] >= iou_threshold:
+                taken[best] = True
+                matched[d] = 1
+    if ignore_boxes is not None and len(ignore_boxes):
+        ignored = iou_matrix(det_boxes, np.asarray(ignore_boxes, np.float64).reshape(-1, 4))
+        matched[(matched == 0) & (ignored.max(axis=1) >= iou_threshold)] = -1
     return matched

@@ -126,12 +126,13 @@ def learning_rate(config, progress):
     return config.lr * 0.5 * (1.0 + math.cos(math.pi * progress / config.epochs))
 
 
-def _targets(video, frame, flip):
-    boxes = torch.from_numpy(np.array(video.boxes[frame]))
+def _targets(video, frame, flip, visible_only=False):
+    keep = ~video.hidden[frame] if visible_only else np.ones(len(video.labels[frame]), bool)
+    boxes = torch.from_numpy(np.array(video.boxes[frame][keep]))
     if flip:
         boxes = torch.stack([1 - boxes[:, 2], boxes[:, 1], 1 - boxes[:, 0], boxes[:, 3]], 1)
-    return {'boxes': boxes, 'labels': torch.from_numpy(video.labels[frame]),
-            'intent': torch.from_numpy(video.intent[frame])}
+    return {'boxes': boxes, 'labels': torch.from_numpy(video.labels[frame][keep]),
+            'intent': torch.from_numpy(video.intent[frame][keep])}
 
 
 def _image(cache, video, frame, flip, gain):
@@ -271,7 +272,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
             if config.mode == 'detector':
                 x = torch.stack([_image(cache, vids[v], f, fl, g)
                                  for (v, f), fl, g in zip(batch, flips, gains)]).to(device)
-                targets = [_targets(vids[v], f, fl) for (v, f), fl in zip(batch, flips)]
+                # fully occluded pedestrians are invisible: not detection targets
+                targets = [_targets(vids[v], f, fl, visible_only=True)
+                           for (v, f), fl in zip(batch, flips)]
                 parts = region_loss(net(x).float(),
                                     [{k: t.to(device) for k, t in tg.items()} for tg in targets],
                                     anchors)
@@ -289,7 +292,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
                                               for k in range(seq - 1, -1, -1)])
                                  for (v, f, _, _), g in zip(batch, gains)]).to(device)
             raw, intent = net(clips)
-            det = region_loss(raw.float(), targets, anchors)['total']
+            visible = [{k: t.to(device) for k, t in _targets(vids[v], f, False, True).items()}
+                       for v, f, _, _ in batch]
+            det = region_loss(raw.float(), visible, anchors)['total']
             aux, _ = intention_loss(intent.float(), targets, anchors)
             return det + config.intent_weight * aux, {'det': det.item(), 'intent': aux.item()}
 

@@ -47,6 +47,25 @@ def test_video_targets_normalised_with_intent(mini):
             assert label == -1
 
 
+def test_video_targets_hide_fully_occluded_pedestrians(mini):
+    targets = video_targets(mini, 'set03', 'video_0001')
+    full = pie.CODES['occlusion']['full']
+    want = {}
+    for track in mini.annotations('set03', 'video_0001').tracks:
+        if track.label == 'pedestrian':
+            for frame, code in zip(track.frames.tolist(), track.codes['occlusion'].tolist()):
+                want[(frame, track.object_id)] = code == full
+    seen = set()
+    for frame, hidden in targets.hidden.items():
+        assert hidden.dtype == bool and hidden.shape == targets.labels[frame].shape
+        assert not hidden[targets.labels[frame] != 0].any()
+        for ped_id, flag in zip(targets.ped_ids[frame], hidden.tolist()):
+            if ped_id:
+                assert flag == want[(frame, ped_id)]
+                seen.add(flag)
+    assert seen == {True, False}
+
+
 def test_window_samples_follow_protocol_counts(mini):
     targets = [video_targets(mini, *sv) for sv in split_videos(mini, 'test')]
     windows = window_samples(mini, targets, 'test', step=3, seq_len=4)

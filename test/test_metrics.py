@@ -55,3 +55,20 @@ def test_match_detections_one_truth_once():
     truth = [[0, 0, 10, 10]]
     dets = [[0, 0, 10, 10], [1, 1, 10, 10], [50, 50, 60, 60]]
     assert match_detections(dets, [0.9, 0.95, 0.5], truth).tolist() == [0, 1, 0]
+
+
+def test_match_detections_ignored_box_neither_hit_nor_false_positive():
+    truth = [[0, 0, 10, 10]]
+    hidden = [[100, 100, 120, 140]]
+    dets = [[0, 0, 10, 10], [101, 100, 120, 140], [50, 50, 60, 60]]
+    matched = match_detections(dets, [0.9, 0.8, 0.7], truth, ignore_boxes=hidden)
+    assert matched.tolist() == [1, -1, 0]
+    # with no truth at all, a detection of the ignored box is still left out
+    assert match_detections(dets[1:2], [0.8], [], ignore_boxes=hidden).tolist() == [-1]
+
+
+def test_average_precision_skips_ignored_detections():
+    # ranked 1, -1, 0, 1 with 2 truths: as if the ignored detection were not there
+    ap = average_precision([0.9, 0.85, 0.8, 0.7], [1, -1, 0, 1], 2)
+    assert ap == pytest.approx(average_precision([0.9, 0.8, 0.7], [1, 0, 1], 2))
+    assert ap == pytest.approx(1 / 2 * 1.0 + 1 / 2 * (2 / 3))

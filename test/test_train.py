@@ -1,10 +1,12 @@
 """Training: each mode learns on a tiny synthetic set; checkpoints reload; resume repeats."""
 
 from conftest import tiny_config
+import numpy as np
 from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
+from pedmtl_ros.data.frames import VideoTargets
 from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.model.multitask import MultitaskNet
-from pedmtl_ros.train import learning_rate, train, TrainConfig
+from pedmtl_ros.train import _targets, learning_rate, train, TrainConfig
 import pytest
 import torch
 
@@ -99,6 +101,18 @@ def test_train_auxiliary_builds_requested_head(tiny_set, tmp_path):
     before = load_checkpoint(init)['model'].detector.state_dict()
     for key, value in last['model'].detector.state_dict().items():
         assert torch.equal(before[key], value), key
+
+
+def test_train_targets_drop_hidden_boxes_for_detection_only():
+    boxes = np.array([[0.1, 0.2, 0.3, 0.6], [0.5, 0.1, 0.9, 0.4]], np.float32)
+    video = VideoTargets('set01', 'video_0001', 640, 360, {0: boxes}, {0: np.array([0, 0])},
+                         {0: np.array([1, 0])}, {0: np.array([10.0, 20.0])},
+                         {0: ['a', 'b']}, {0: np.array([False, True])})
+    every = _targets(video, 0, flip=False)
+    visible = _targets(video, 0, flip=True, visible_only=True)
+    assert every['boxes'].shape == (2, 4) and every['intent'].tolist() == [1, 0]
+    assert visible['labels'].tolist() == [0] and visible['intent'].tolist() == [1]
+    assert torch.allclose(visible['boxes'], torch.tensor([[0.7, 0.2, 0.9, 0.6]]))
 
 
 def test_learning_rate_cosine_decays_to_zero():

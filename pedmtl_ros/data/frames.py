@@ -124,6 +124,9 @@ class VideoTargets:
     :param intent: ``{frame: [M]}`` 1/0 for pedestrians with attributes, else -1
     :param heights: ``{frame: [M]}`` box heights in annotation pixels
     :param ped_ids: ``{frame: [M]}`` PIE ids (``''`` for other classes)
+    :param hidden: ``{frame: [M]}`` bool, True for a fully occluded pedestrian (PIE
+        ``occlusion=full``): nothing of it is visible, so detection neither learns from it nor
+        counts it (an ignored box, as KITTI's DontCare); intention still uses it
     """
 
     set_id: str
@@ -135,6 +138,7 @@ class VideoTargets:
     intent: dict
     heights: dict
     ped_ids: dict
+    hidden: dict
 
 
 def video_targets(dataset, set_id, video_id):
@@ -158,19 +162,22 @@ def video_targets(dataset, set_id, video_id):
         cls = LABEL_TO_CLASS[track.label]
         attrs = attributes.get(track.object_id) if track.label == 'pedestrian' else None
         label = int(attrs.intends_to_cross) if attrs is not None else -1
-        for frame, box in zip(track.frames.tolist(), track.boxes):
+        hidden = (track.codes['occlusion'] == pie.CODES['occlusion']['full']
+                  if track.label == 'pedestrian' else np.zeros(len(track.frames), bool))
+        for frame, box, full in zip(track.frames.tolist(), track.boxes, hidden.tolist()):
             per_frame.setdefault(frame, []).append(
                 (box / scale, cls, label, box[3] - box[1],
-                 track.object_id if track.label == 'pedestrian' else ''))
-    boxes, labels, intent, heights, ids = {}, {}, {}, {}, {}
+                 track.object_id if track.label == 'pedestrian' else '', full))
+    boxes, labels, intent, heights, ids, hidden_boxes = {}, {}, {}, {}, {}, {}
     for frame, rows in per_frame.items():
         boxes[frame] = np.clip(np.array([r[0] for r in rows], np.float32), 0.0, 1.0)
         labels[frame] = np.array([r[1] for r in rows], np.int64)
         intent[frame] = np.array([r[2] for r in rows], np.int64)
         heights[frame] = np.array([r[3] for r in rows], np.float32)
         ids[frame] = [r[4] for r in rows]
+        hidden_boxes[frame] = np.array([r[5] for r in rows], bool)
     return VideoTargets(set_id, video_id, video.width, video.height, boxes, labels, intent,
-                        heights, ids)
+                        heights, ids, hidden_boxes)
 
 
 def split_videos(dataset, split):
