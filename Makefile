@@ -16,7 +16,7 @@ export PYTHONUNBUFFERED := 1
 INSTALLED := PYTHONPATH=$(CURDIR)/install/pedmtl_ros/lib/python3.11/site-packages \
 	$(CURDIR)/install/pedmtl_ros/lib/pedmtl_ros
 
-.PHONY: install test demo bench soak soak-ci lint clean
+.PHONY: install test demo bench node-latency soak soak-ci lint clean
 
 install: $(BUILD_STAMP)
 
@@ -39,9 +39,14 @@ demo: install
 
 bench: install
 	@mkdir -p out
-	$(INSTALLED)/pedmtl bench --config edge --repeats 3 --warmup 1 --plot out/bench_edge.png --json > out/bench_edge.json
-	$(INSTALLED)/pedmtl bench --config paper --repeats 3 --warmup 1 --plot out/bench_paper.png --json > out/bench_paper.json
+	$(INSTALLED)/pedmtl bench --config edge --repeats 10 --warmup 2 --plot out/bench_edge.png --json > out/bench_edge.json
+	$(INSTALLED)/pedmtl bench --config paper --repeats 5 --warmup 1 --plot out/bench_paper.png --json > out/bench_paper.json
 	$(PY) -c "import json, sys; sys.path.insert(0, '.'); from pedmtl_ros.bench import format_table; [print(n, format_table(json.load(open(f'out/bench_{n}.json'))), sep='\n') for n in ('edge', 'paper')]"
+
+# the node on the replayed demo bag at 10 and 30 Hz: latency, node overhead, drops (issue #6)
+node-latency: install
+	$(INSTALLED)/pedmtl soak bags/pedmtl_demo --seconds 60 --rate 10 --out out/node-10hz
+	$(INSTALLED)/pedmtl soak bags/pedmtl_demo --seconds 60 --rate 30 --out out/node-30hz
 
 # 10 minutes at 30 Hz (RELIABILITY.md); CI runs the 60 s version
 soak: install

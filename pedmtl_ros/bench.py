@@ -5,6 +5,8 @@ All variants run in one process on the same frames, interleaved round-robin afte
 for each pedestrian count:
 
 - **detector only**: preprocessing, YOLOv2, decoding and NMS;
+- **detector only, optimized**: the same with the optimized engine's detector (batch norm
+  folded, channels-last), the fair reference for the optimized single shot;
 - **single shot**: the streaming engine, trunk then the detector rest and the ConvLSTM head in
   two threads, then association of ``peds`` pedestrians;
 - **single shot, serial heads**: the same engine with the heads one after the other;
@@ -24,7 +26,7 @@ import time
 import numpy as np
 from pedmtl_ros.config import preset
 from pedmtl_ros.engine import StreamingEngine
-from pedmtl_ros.inference import detect
+from pedmtl_ros.inference import detect, detections_from_raw, preprocess
 from pedmtl_ros.model.multitask import associate, MultitaskNet
 from pedmtl_ros.model.sequential import SequentialIntent, SequentialStream
 import torch
@@ -92,6 +94,12 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             return result
         return run
 
+    def optimized_detector():
+        with torch.inference_mode():
+            x = preprocess(next_frame(), size, device).contiguous(
+                memory_format=torch.channels_last)
+            detections_from_raw(optimized.detector(x), optimized.detector, size, 0.25, 0.45)
+
     def sequential_run(count):
         boxes = _boxes(count, size, rng)
         tracks = list(range(count))
@@ -114,6 +122,7 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
         variants = {'detector': lambda: detect(model.detector, next_frame(), 0.25, 0.45, device),
                     'single_shot': single_shot(parallel, count),
                     'single_shot_serial': single_shot(serial, count),
+                    'detector_optimized': optimized_detector,
                     'single_shot_optimized': single_shot(optimized, count),
                     'sequential': sequential_run(count)}
         times = {name: [] for name in variants}
@@ -130,7 +139,8 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             row[f'{name}_ms'] = float(np.median(values))
             row[f'{name}_p95_ms'] = float(np.percentile(values, 95))
         results.append(row)
-        log(f'{count:3d} peds: detector {row["detector_ms"]:.1f} ms, single shot '
+        log(f'{count:3d} peds: detector {row["detector_ms"]:.1f} ms (optimized '
+            f'{row["detector_optimized_ms"]:.1f}), single shot '
             f'{row["single_shot_ms"]:.1f} ms (serial {row["single_shot_serial_ms"]:.1f}, '
             f'optimized {row["single_shot_optimized_ms"]:.1f}), '
             f'sequential {row["sequential_ms"]:.1f} ms')
@@ -171,8 +181,8 @@ def write_plot(result, path):
     from pedmtl_ros.plotting import line_plot
     peds = [r['peds'] for r in result['results']]
     series = {name.replace('_', ' '): (peds, [r[f'{name}_ms'] for r in result['results']])
-              for name in ('detector', 'single_shot', 'single_shot_serial',
-                           'single_shot_optimized', 'sequential')}
+              for name in ('detector', 'detector_optimized', 'single_shot',
+                           'single_shot_serial', 'single_shot_optimized', 'sequential')}
     return line_plot(path, series, 'pedestrians', 'ms per frame',
                      f'{result["config"]} on {result["device"]} ({result["threads"]} threads)')
 
@@ -184,11 +194,14 @@ def format_table(result):
     :param result: the dict of :func:`run_bench`
     :returns: the table text
     """
-    lines = ['| peds | detector ms | single shot ms | serial heads ms | optimized ms | '
-             'sequential ms |', '|---|---|---|---|---|---|']
+    lines = ['| peds | detector ms | single shot ms | serial heads ms | optimized detector ms | '
+             'optimized single shot ms | optimized ratio | sequential ms |',
+             '|---|---|---|---|---|---|---|---|']
     for r in result['results']:
+        ratio = r['single_shot_optimized_ms'] / r['detector_optimized_ms']
         lines.append(f'| {r["peds"]} | {r["detector_ms"]:.1f} | {r["single_shot_ms"]:.1f} | '
-                     f'{r["single_shot_serial_ms"]:.1f} | {r["single_shot_optimized_ms"]:.1f} | '
+                     f'{r["single_shot_serial_ms"]:.1f} | {r["detector_optimized_ms"]:.1f} | '
+                     f'{r["single_shot_optimized_ms"]:.1f} | {ratio:.2f} | '
                      f'{r["sequential_ms"]:.1f} |')
     return '\n'.join(lines)
 

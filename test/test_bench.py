@@ -22,8 +22,8 @@ def test_bench_measures_every_variant(tmp_path):
                        checkpoint=_checkpoint(tmp_path), log=lambda _: None)
     assert [r['peds'] for r in result['results']] == [0, 3]
     for row in result['results']:
-        for name in ('detector', 'single_shot', 'single_shot_serial', 'single_shot_optimized',
-                     'sequential'):
+        for name in ('detector', 'single_shot', 'single_shot_serial', 'detector_optimized',
+                     'single_shot_optimized', 'sequential'):
             assert row[f'{name}_ms'] > 0 and row[f'{name}_p95_ms'] >= row[f'{name}_ms']
     assert set(result) >= {'config', 'device', 'threads', 'results', 'param_mb', 'peak_rss_mb'}
     from pedmtl_ros.model.sequential import SequentialIntent
@@ -32,7 +32,11 @@ def test_bench_measures_every_variant(tmp_path):
                for p in m.parameters()) / 2**20
     assert result['param_mb']['sequential'] == want
     assert write_plot(result, tmp_path / 'b.png').is_file()
-    assert format_table(result).count('\n') == 3
+    table = format_table(result)
+    assert table.count('\n') == 3
+    row = result['results'][1]
+    ratio = row['single_shot_optimized_ms'] / row['detector_optimized_ms']
+    assert table.splitlines()[3].split(' | ')[6] == f'{ratio:.2f}'
 
 
 def test_bench_cli_json(tmp_path, capsys):

@@ -8,7 +8,7 @@ import numpy as np
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.ros.conversions import (cloud_to_table, INTENT_FIELDS, make_header, rgb_to_image,
                                         stamp_to_seconds)
-from pedmtl_ros.ros.detector_node import PARAMETERS
+from pedmtl_ros.ros.detector_node import PARAMETERS, timing_summary
 import pytest
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
 from ros_harness import Harness, NODE, start_node
@@ -224,6 +224,11 @@ def test_detector_node_diagnostics_report_stale_input(run):
     assert {'processing_ms', 'pipeline_latency_ms', 'dropped', 'buffer_fill'} <= set(values)
     assert int(values['processed']) >= 2 and values['window_resets'] != '0'
     assert not math.isnan(float(values['processing_ms']))
+    # the stamps are 600 s into the epoch, so latencies are huge here; the soak test checks
+    # them against live stamps
+    for key in ('latency_ms_p50', 'latency_ms_p95', 'engine_ms_p50', 'overhead_ms_p50'):
+        assert math.isfinite(float(values[key]))
+    assert 0 < float(values['engine_ms_p50']) < float(values['latency_ms_p50'])
 
 
 def test_detector_yaml_matches_declared_defaults():
@@ -371,3 +376,13 @@ def test_incompatible_qos_message_names_policy_and_fix():
     other = incompatible_qos_message('/cam', int(QoSPolicyKind.DEADLINE), 'best_effort')
     assert 'deadline policy' in other and 'ros2 topic info -v /cam' in other
     assert '\n' not in reliable + other
+
+
+def test_timing_summary_overhead_is_latency_minus_engine():
+    timings = [(50.0, 40.0), (60.0, 45.0), (100.0, 60.0)]
+    summary = timing_summary(timings)
+    assert summary['latency_ms_p50'] == 60.0 and summary['engine_ms_p50'] == 45.0
+    # per-frame overheads 10, 15, 40: the median of the differences, not of each side
+    assert summary['overhead_ms_p50'] == 15.0
+    assert summary['latency_ms_p95'] == pytest.approx(96.0)
+    assert all(math.isnan(v) for v in timing_summary([]).values())

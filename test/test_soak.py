@@ -47,8 +47,9 @@ def test_summarize_flags_memory_growth():
     samples = {'t': list(range(20)), 'rss_mb': [100.0] * 10 + [120.0] * 10, 'sent': [0] * 20}
     arrivals = np.linspace(0, 19, 100)
     summary = summarize(samples, arrivals, np.full(100, 30.0), 600, 20, 30.0, 0.0,
-                        {'received': '200', 'dropped': '20'})
+                        {'received': '200', 'dropped': '20', 'overhead_ms_p50': '1.50'})
     assert summary['rss_growth'] == pytest.approx(0.2)
+    assert summary['node_overhead_ms_p50'] == 1.5 and math.isnan(summary['node_engine_ms_p50'])
     assert not summary['rss_ok'] and summary['latency_ok']
     assert summary['drop_rate_busy'] == pytest.approx(0.1)
     assert summary['output_fraction'] == pytest.approx(100 / 600)
@@ -80,6 +81,7 @@ def test_run_soak_streams_through_the_node(tmp_path, monkeypatch):
     assert summary['node_exit_code'] == 0 and summary['node_alive_at_end']
     assert summary['images_sent'] == pytest.approx(180, abs=3)
     assert summary['clouds_received'] > 30  # sampled at 10 fps for 6 s
+    assert 0 < summary['node_engine_ms_p50'] <= summary['node_latency_ms_p50']
     record = json.loads((tmp_path / 'out' / 'soak.json').read_text())
     assert record['summary']['images_sent'] == summary['images_sent']
     assert len(record['per_second']['rss_mb']) == 6

@@ -6,6 +6,7 @@ newest frame to a worker thread, which samples by stamp, converts, runs the stre
 (:mod:`pedmtl_ros.engine`) and publishes ``/pedestrians/intent``.
 """
 
+from collections import deque
 import math
 import sys
 import threading
@@ -35,6 +36,9 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data,
                        QoSPolicyKind, QoSProfile, ReliabilityPolicy)
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
+
+# frames whose timings /diagnostics summarises
+TIMING_WINDOW = 600
 
 # name -> (default, description, range or choices)
 PARAMETERS = {
@@ -157,6 +161,8 @@ class DetectorNode(Node):
         self.slot = LatestSlot()
         self.stats = {'processed': 0, 'skipped': 0, 'bad': 0, 'resets': 0,
                       'processing_ms': math.nan, 'latency_ms': math.nan, 'last_input': None}
+        # (pipeline latency, engine time) of the last frames, for percentiles: bounded
+        self.timings = deque(maxlen=TIMING_WINDOW)
         self._warned = {}
         input_qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=1,
@@ -273,11 +279,13 @@ class DetectorNode(Node):
                                        f'next {self.engine.ring.capacity} frames')
         start = time.perf_counter()
         result = self.engine.process(rgb)
+        engine_ms = (time.perf_counter() - start) * 1e3
         table = self.build_table(result, rgb.shape[:2])
         self.intent_pub.publish(conversions.table_to_cloud(table, msg.header))
         self.stats['processing_ms'] = (time.perf_counter() - start) * 1e3
         now = self.get_clock().now().nanoseconds * 1e-9
         self.stats['latency_ms'] = (now - stamp) * 1e3
+        self.timings.append((self.stats['latency_ms'], engine_ms))
         self.stats['processed'] += 1
         if self.image_pub.get_subscription_count():
             self.image_pub.publish(conversions.rgb_to_image(annotate(rgb, table), msg.header))
@@ -328,6 +336,7 @@ class DetectorNode(Node):
                   'processed': str(s['processed']), 'skipped_by_rate': str(s['skipped']),
                   'bad_input': str(s['bad']), 'window_resets': str(s['resets']),
                   'buffer_fill': f'{len(self.engine.ring)}/{self.engine.ring.capacity}'}
+        values.update({k: f'{v:.2f}' for k, v in timing_summary(list(self.timings)).items()})
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
@@ -338,6 +347,28 @@ class DetectorNode(Node):
         self._running = False
         self._worker.join(timeout=5.0)
         self.engine.close()
+
+
+def timing_summary(timings):
+    """
+    Summarise the last frames' timings for ``/diagnostics``.
+
+    The node's overhead is what the pipeline latency (publish time minus image stamp) adds to
+    the engine's own time: transport to the node, decoding, sampling, the table and the
+    publish.
+
+    :param timings: ``[(latency_ms, engine_ms), ...]``, one pair per published frame
+    :returns: ``{'latency_ms_p50', 'latency_ms_p95', 'engine_ms_p50', 'overhead_ms_p50'}``,
+        NaN without frames
+    """
+    if not timings:
+        return dict.fromkeys(('latency_ms_p50', 'latency_ms_p95', 'engine_ms_p50',
+                              'overhead_ms_p50'), math.nan)
+    latency, engine = np.array(timings, dtype=np.float64).T
+    return {'latency_ms_p50': float(np.percentile(latency, 50)),
+            'latency_ms_p95': float(np.percentile(latency, 95)),
+            'engine_ms_p50': float(np.percentile(engine, 50)),
+            'overhead_ms_p50': float(np.percentile(latency - engine, 50))}
 
 
 def incompatible_qos_message(topic, policy, reliability):

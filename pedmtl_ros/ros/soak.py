@@ -239,13 +239,19 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
     :param rate_hz: the image rate
     :param warmup_s: seconds not judged
     :param diagnostics: the node's last diagnostics ``{key: value}``
-    :returns: a JSON-ready dict with the figures and ``rss_ok`` / ``latency_ok``
+    :returns: a JSON-ready dict with the figures, the node's own timings of its last frames
+        (``node_latency_ms_p50`` ... ``node_overhead_ms_p50``, from its diagnostics) and
+        ``rss_ok`` / ``latency_ok``
     :raises ValueError: when the run is too short to judge
     """
     baseline, final, growth = rss_growth(samples['t'], samples['rss_mb'], warmup_s)
     first, last, ratio = latency_drift(arrivals, latencies, warmup_s)
     received = int(diagnostics.get('received', 0) or 0)
     dropped = int(diagnostics.get('dropped', 0) or 0)
+    # the node's own view of its last frames: publish time minus stamp, and its engine share
+    node_timing = {f'node_{key}': float(diagnostics.get(key, 'nan'))
+                   for key in ('latency_ms_p50', 'latency_ms_p95', 'engine_ms_p50',
+                               'overhead_ms_p50')}
     return {
         'seconds': seconds, 'rate_hz': rate_hz, 'warmup_s': warmup_s, 'images_sent': sent,
         'clouds_received': len(latencies),
@@ -259,6 +265,7 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
         'latency_ms_p95': float(np.percentile(latencies, 95)),
         'latency_p95_first_third_ms': first, 'latency_p95_last_third_ms': last,
         'latency_drift': ratio,
+        **node_timing,
         'rss_ok': growth < RSS_GROWTH_BAR, 'latency_ok': ratio <= DRIFT_BAR}
 
 
