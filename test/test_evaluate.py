@@ -6,7 +6,7 @@ from conftest import tiny_config
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.cli import main
 from pedmtl_ros.data import pie
-from pedmtl_ros.data.frames import frame_step
+from pedmtl_ros.data.frames import frame_step, split_videos, video_targets
 from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.evaluate import evaluate, format_result, parse_layers
 from pedmtl_ros.model.multitask import MultitaskNet
@@ -18,7 +18,7 @@ import torch
 def setup(tmp_path_factory):
     base = tmp_path_factory.mktemp('eval')
     root = base / 'mini'
-    generate(root, SynthConfig(videos=3, seconds=4.0, width=192, height=128, seed=21,
+    generate(root, SynthConfig(videos=3, seconds=4.0, width=192, height=128, seed=23,
                                sets=('set03', 'set01', 'set05'), pedestrians=(4, 6)))
     torch.manual_seed(0)
     checkpoints = {}
@@ -47,6 +47,11 @@ def test_evaluate_trivial_baseline_is_positive_rate(setup):
     assert set(result['map50']) == {'pedestrian', 'crosswalk', 'vehicle', 'traffic_light',
                                     'mean'}
     assert result['rows']['peds > 120 px']['count'] <= row['count']
+    # every fully occluded pedestrian on an evaluated frame is an ignored box
+    dataset = pie.PieDataset(root)
+    videos = [video_targets(dataset, *sv) for sv in split_videos(dataset, 'test')]
+    hidden = sum(int(v.hidden[f].sum()) for v in videos for f in v.hidden if f % step == 0)
+    assert result['map50_ignored_boxes'] == hidden > 0
     text = format_result(result)
     assert 'always-cross acc' in text and 'AUC' in text
 
