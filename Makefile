@@ -41,7 +41,7 @@ bench: install
 	@mkdir -p out
 	$(INSTALLED)/pedmtl bench --config edge --repeats 10 --warmup 2 --plot out/bench_edge.png --json > out/bench_edge.json
 	$(INSTALLED)/pedmtl bench --config paper --repeats 5 --warmup 1 --plot out/bench_paper.png --json > out/bench_paper.json
-	$(PY) -c "import json, sys; sys.path.insert(0, '.'); from pedmtl_ros.bench import format_table; [print(n, format_table(json.load(open(f'out/bench_{n}.json'))), sep='\n') for n in ('edge', 'paper')]"
+	$(PY) -c "import json, sys; sys.path.insert(0, '.'); from pedmtl_ros.bench import format_stages, format_table; [print(n, format_table(r), format_stages(r), sep='\n\n') for n in ('edge', 'paper') for r in [json.load(open(f'out/bench_{n}.json'))]]"
 
 # the node on the replayed demo bag at 10 and 30 Hz: latency, node overhead, drops (issue #6)
 node-latency: install

@@ -83,9 +83,17 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
         frame_index[0] += 1
         return frames[frame_index[0] % len(frames)]
 
-    def single_shot(engine, count):
+    # per-stage times of the single-shot engines, from each timed frame's FrameResult
+    stages = {name: {} for name in ('single_shot', 'single_shot_serial',
+                                    'single_shot_optimized')}
+    recording = [False]
+
+    def single_shot(engine, count, name):
         def run():
             result = engine.process(next_frame())
+            if recording[0]:
+                for stage, (begin, end) in result.timings.items():
+                    stages[name].setdefault(stage, []).append((end - begin) * 1e3)
             cells = torch.stack([torch.randint(0, grid[0], (count,)),
                                  torch.randint(0, grid[1], (count,)),
                                  torch.randint(0, model.detector.num_anchors, (count,))], 1)
@@ -120,13 +128,15 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             feature = sequential.crop_features(torch.rand(1, 3, 224, 224, device=device))[0]
         stream.fill(range(count), feature, [0.4, 0.4, 0.45, 0.6])
         variants = {'detector': lambda: detect(model.detector, next_frame(), 0.25, 0.45, device),
-                    'single_shot': single_shot(parallel, count),
-                    'single_shot_serial': single_shot(serial, count),
+                    'single_shot': single_shot(parallel, count, 'single_shot'),
+                    'single_shot_serial': single_shot(serial, count, 'single_shot_serial'),
                     'detector_optimized': optimized_detector,
-                    'single_shot_optimized': single_shot(optimized, count),
+                    'single_shot_optimized': single_shot(optimized, count,
+                                                         'single_shot_optimized'),
                     'sequential': sequential_run(count)}
         times = {name: [] for name in variants}
         for round_index in range(warmup + repeats):
+            recording[0] = round_index >= warmup
             for name, run in variants.items():
                 sync()
                 start = time.perf_counter()
@@ -165,6 +175,9 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             'threads': torch.get_num_threads(), 'repeats': repeats,
             'sequential_backbone': sequential.name, 'results': results,
             'vgg16_crop_ms': crop_ms,
+            # medians over every timed frame; in parallel engines detector and intent overlap
+            'stages_ms': {name: {stage: float(np.median(v)) for stage, v in found.items()}
+                          for name, found in stages.items()},
             'param_mb': {'single_shot': _param_mb(model),
                          'sequential': _param_mb(model.detector, sequential)},
             'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
@@ -203,6 +216,22 @@ def format_table(result):
                      f'{r["single_shot_serial_ms"]:.1f} | {r["detector_optimized_ms"]:.1f} | '
                      f'{r["single_shot_optimized_ms"]:.1f} | {ratio:.2f} | '
                      f'{r["sequential_ms"]:.1f} |')
+    return '\n'.join(lines)
+
+
+def format_stages(result):
+    """
+    Render the single-shot engines' stage medians as a Markdown table.
+
+    :param result: the dict of :func:`run_bench`
+    :returns: the table text
+    """
+    names = ('trunk', 'detector', 'intent', 'associate')
+    lines = ['| engine | ' + ' | '.join(f'{n} ms' for n in names) + ' |',
+             '|---|' + '---|' * len(names)]
+    for engine, found in result['stages_ms'].items():
+        cells = ' | '.join(f'{found[n]:.1f}' if n in found else '-' for n in names)
+        lines.append(f'| {engine.replace("_", " ")} | {cells} |')
     return '\n'.join(lines)
 
 

@@ -3,7 +3,7 @@
 import json
 
 from conftest import tiny_config
-from pedmtl_ros.bench import format_table, run_bench, write_plot
+from pedmtl_ros.bench import format_stages, format_table, run_bench, write_plot
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.cli import main
 from pedmtl_ros.model.multitask import MultitaskNet
@@ -37,6 +37,12 @@ def test_bench_measures_every_variant(tmp_path):
     row = result['results'][1]
     ratio = row['single_shot_optimized_ms'] / row['detector_optimized_ms']
     assert table.splitlines()[3].split(' | ')[6] == f'{ratio:.2f}'
+    # stage medians of every single-shot engine: the trunk and detector always run
+    for engine, found in result['stages_ms'].items():
+        assert {'trunk', 'detector', 'associate'} <= set(found)
+        assert all(v > 0 for v in found.values())
+    assert 'intent' in result['stages_ms']['single_shot_optimized']
+    assert format_stages(result).count('\n') == 4
 
 
 def test_bench_cli_json(tmp_path, capsys):
