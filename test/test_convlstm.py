@@ -41,6 +41,15 @@ def test_convlstm_cell_matches_lstm_equations():
     torch.testing.assert_close(h1, torch.sigmoid(o) * torch.tanh(c_want))
 
 
+def test_convlstm_cell_zero_state_equals_explicit_zeros():
+    torch.manual_seed(2)
+    cell = ConvLSTMCell(2, 3, 3)
+    x_gates = cell.input_conv(torch.randn(2, 2, 4, 5))
+    zeros = torch.zeros(2, 3, 4, 5)
+    for got, want in zip(cell.step(x_gates, None), cell.step(x_gates, (zeros, zeros))):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+
+
 def test_convlstm_cell_rejects_even_kernel():
     with pytest.raises(ValueError, match='odd'):
         ConvLSTMCell(2, 3, 2)

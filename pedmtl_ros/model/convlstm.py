@@ -39,12 +39,13 @@ class ConvLSTMCell(nn.Module):
         :returns: the new ``(h, c)``
         """
         if state is None:
-            zeros = x_gates.new_zeros(x_gates.shape[0], self.hidden, *x_gates.shape[2:])
-            state = (zeros, zeros)
-        h, c = state
-        gates = x_gates + self.hidden_conv(h)
-        i, f, o, g = gates.chunk(4, dim=1)
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+            # zero state: the hidden convolution (no bias) adds nothing, and c starts at 0
+            i, f, o, g = x_gates.chunk(4, dim=1)
+            c = torch.sigmoid(i) * torch.tanh(g)
+        else:
+            h, c = state
+            i, f, o, g = (x_gates + self.hidden_conv(h)).chunk(4, dim=1)
+            c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         h = torch.sigmoid(o) * torch.tanh(c)
         return h, c
 
