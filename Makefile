@@ -44,8 +44,9 @@ bench: install
 	$(PY) -c "import json, sys; sys.path.insert(0, '.'); from pedmtl_ros.bench import format_stages, format_table; [print(n, format_table(r), format_stages(r), sep='\n\n') for n in ('edge', 'paper') for r in [json.load(open(f'out/bench_{n}.json'))]]"
 
 # the node on the replayed demo bag at 10 and 30 Hz: latency, node overhead, drops (issue #6)
+# (a measurement: the second run goes on when the first misses a soak bar)
 node-latency: install
-	$(INSTALLED)/pedmtl soak bags/pedmtl_demo --seconds 60 --rate 10 --out out/node-10hz
+	-$(INSTALLED)/pedmtl soak bags/pedmtl_demo --seconds 60 --rate 10 --out out/node-10hz
 	$(INSTALLED)/pedmtl soak bags/pedmtl_demo --seconds 60 --rate 30 --out out/node-30hz
 
 # 10 minutes at 30 Hz (RELIABILITY.md); CI runs the 60 s version

@@ -33,6 +33,9 @@ def test_latency_drift_compares_first_and_last_thirds():
     assert steady == (20.0, 20.0, 1.0)
     growing = latency_drift(times, 10.0 + times, warmup_s=0)  # a queue building up
     assert growing[2] > 2.0
+    # three seconds of outside load at the end are not a drift
+    spiked = np.where(times >= 27.0, 200.0, 20.0)
+    assert latency_drift(times, spiked, warmup_s=0) == (20.0, 20.0, 1.0)
     with pytest.raises(ValueError, match='no output after'):
         latency_drift([1.0], [5.0], warmup_s=10)
 

@@ -76,6 +76,9 @@ def latency_drift(times, latencies, warmup_s):
     """
     Compare the latency p95 of the last third of the run with the first third.
 
+    Each third's figure is the median over its seconds of each second's p95, so a queue that
+    builds up (every late second slower) shows, and a few seconds of outside load do not.
+
     :param times: ``[L]`` arrival times (seconds since the start)
     :param latencies: ``[L]`` latencies in ms
     :param warmup_s: seconds to ignore at the start
@@ -88,11 +91,14 @@ def latency_drift(times, latencies, warmup_s):
     if not len(times):
         raise ValueError(f'no output after a {warmup_s:g} s warm-up')
     span = (times.max() - warmup_s) / 3.0
-    first = latencies[times < warmup_s + span]
-    last = latencies[times >= times.max() - span]
+    bins = np.floor(times)
+    seconds = np.unique(bins)
+    p95 = np.array([np.percentile(latencies[bins == b], 95) for b in seconds])
+    first = p95[seconds < warmup_s + span]
+    last = p95[seconds + 1.0 > times.max() - span]
     if not len(first) or not len(last):
         raise ValueError('too few outputs to compare the first and last thirds')
-    a, b = float(np.percentile(first, 95)), float(np.percentile(last, 95))
+    a, b = float(np.median(first)), float(np.median(last))
     return a, b, b / a
 
 
