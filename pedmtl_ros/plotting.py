@@ -7,6 +7,19 @@ COLOURS = [(200, 80, 30), (40, 140, 230), (60, 170, 60), (40, 40, 200), (150, 60
            (20, 160, 180)]
 
 
+def tick_label(value, span):
+    """
+    Format an axis tick, showing a value that is zero at the axis' scale as ``0``.
+
+    :param value: the tick's value
+    :param span: the axis' extent
+    :returns: the label (three significant digits)
+    """
+    if abs(value) < 1e-6 * abs(span):
+        return '0'
+    return f'{value:.3g}'
+
+
 def line_plot(path, series, xlabel, ylabel, title, size=(640, 420), diagonal=False):
     """
     Plot named ``(x, y)`` series.
@@ -42,10 +55,10 @@ def line_plot(path, series, xlabel, ylabel, title, size=(640, 420), diagonal=Fal
         fx, fy = x0 + (x1 - x0) * k / 4, y0 + (y1 - y0) * k / 4
         px, _ = to_px(fx, y0)
         _, py = to_px(x0, fy)
-        cv2.putText(image, f'{fx:.3g}', (int(px) - 12, height - bottom + 18),
+        cv2.putText(image, tick_label(fx, x1 - x0), (int(px) - 12, height - bottom + 18),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.putText(image, f'{fy:.3g}', (5, int(py) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                    (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(image, tick_label(fy, y1 - y0), (5, int(py) + 4), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4, (0, 0, 0), 1, cv2.LINE_AA)
     if diagonal:
         a, b = to_px([0, 1], [0, 1])
         cv2.line(image, (int(a[0]), int(b[0])), (int(a[1]), int(b[1])), (180, 180, 180), 1)

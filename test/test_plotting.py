@@ -1,7 +1,7 @@
 """OpenCV line plots."""
 
 import cv2
-from pedmtl_ros.plotting import line_plot
+from pedmtl_ros.plotting import line_plot, tick_label
 
 
 def test_line_plot_writes_png_with_lines(tmp_path):
@@ -17,3 +17,9 @@ def test_line_plot_roc_diagonal(tmp_path):
     path = line_plot(tmp_path / 'roc.png', {'auc': ([0, 0, 1], [0, 1, 1])}, 'fpr', 'tpr', 'roc',
                      diagonal=True)
     assert cv2.imread(str(path)) is not None
+
+
+def test_tick_label_rounds_scale_zero_and_keeps_three_digits():
+    assert tick_label(1.22e-06, 599.0) == '0'
+    assert tick_label(149.75, 599.0) == '150'
+    assert tick_label(0.001, 0.01) == '0.001'
