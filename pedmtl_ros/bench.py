@@ -104,7 +104,7 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
 
     def optimized_detector():
         with torch.inference_mode():
-            x = preprocess(next_frame(), size, device).contiguous(
+            x = preprocess(next_frame(), optimized.detector.input_size, device).contiguous(
                 memory_format=torch.channels_last)
             detections_from_raw(optimized.detector(x), optimized.detector, size, 0.25, 0.45)
 
