@@ -163,6 +163,7 @@ class DetectorNode(Node):
                       'processing_ms': math.nan, 'latency_ms': math.nan, 'last_input': None}
         # (pipeline latency, engine time) of the last frames, for percentiles: bounded
         self.timings = deque(maxlen=TIMING_WINDOW)
+        self._timings_lock = threading.Lock()  # the worker appends, the timer reads
         self._warned = {}
         input_qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=1,
@@ -285,7 +286,8 @@ class DetectorNode(Node):
         self.stats['processing_ms'] = (time.perf_counter() - start) * 1e3
         now = self.get_clock().now().nanoseconds * 1e-9
         self.stats['latency_ms'] = (now - stamp) * 1e3
-        self.timings.append((self.stats['latency_ms'], engine_ms))
+        with self._timings_lock:
+            self.timings.append((self.stats['latency_ms'], engine_ms))
         self.stats['processed'] += 1
         if self.image_pub.get_subscription_count():
             self.image_pub.publish(conversions.rgb_to_image(annotate(rgb, table), msg.header))
@@ -336,7 +338,9 @@ class DetectorNode(Node):
                   'processed': str(s['processed']), 'skipped_by_rate': str(s['skipped']),
                   'bad_input': str(s['bad']), 'window_resets': str(s['resets']),
                   'buffer_fill': f'{len(self.engine.ring)}/{self.engine.ring.capacity}'}
-        values.update({k: f'{v:.2f}' for k, v in timing_summary(list(self.timings)).items()})
+        with self._timings_lock:
+            recent = list(self.timings)
+        values.update({k: f'{v:.2f}' for k, v in timing_summary(recent).items()})
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
