@@ -91,11 +91,10 @@ def latency_drift(times, latencies, warmup_s):
     if not len(times):
         raise ValueError(f'no output after a {warmup_s:g} s warm-up')
     span = (times.max() - warmup_s) / 3.0
-    bins = np.floor(times)
-    seconds = np.unique(bins)
-    p95 = np.array([np.percentile(latencies[bins == b], 95) for b in seconds])
-    first = p95[seconds < warmup_s + span]
-    last = p95[seconds + 1.0 > times.max() - span]
+    p95 = per_second(times, latencies, int(times.max()) + 1, lambda v: np.percentile(v, 95))
+    seconds = np.arange(len(p95))
+    first = p95[(seconds < warmup_s + span) & np.isfinite(p95)]
+    last = p95[(seconds + 1.0 > times.max() - span) & np.isfinite(p95)]
     if not len(first) or not len(last):
         raise ValueError('too few outputs to compare the first and last thirds')
     a, b = float(np.median(first)), float(np.median(last))
