@@ -226,9 +226,11 @@ def test_detector_node_diagnostics_report_stale_input(run):
     assert not math.isnan(float(values['processing_ms']))
     # the stamps are 600 s into the epoch, so latencies are huge here; the soak test checks
     # them against live stamps
-    for key in ('latency_ms_p50', 'latency_ms_p95', 'engine_ms_p50', 'overhead_ms_p50'):
+    for key in ('latency_ms_p50', 'latency_ms_p95', 'engine_ms_p50', 'overhead_ms_p50',
+                'handoff_ms_p50', 'decode_ms_p50', 'output_ms_p50'):
         assert math.isfinite(float(values[key]))
     assert 0 < float(values['engine_ms_p50']) < float(values['latency_ms_p50'])
+    assert float(values['transport_ms_p50']) > 0.5 * float(values['latency_ms_p50'])
 
 
 def test_detector_yaml_matches_declared_defaults():
@@ -379,10 +381,15 @@ def test_incompatible_qos_message_names_policy_and_fix():
 
 
 def test_timing_summary_overhead_is_latency_minus_engine():
-    timings = [(50.0, 40.0), (60.0, 45.0), (100.0, 60.0)]
+    # (latency, transport, handoff, decode, engine, output)
+    timings = [(50.0, 4.0, 1.0, 2.0, 40.0, 3.0), (60.0, 9.0, 0.5, 2.5, 45.0, 3.0),
+               (100.0, 30.0, 2.0, 4.0, 60.0, 4.0)]
     summary = timing_summary(timings)
     assert summary['latency_ms_p50'] == 60.0 and summary['engine_ms_p50'] == 45.0
     # per-frame overheads 10, 15, 40: the median of the differences, not of each side
     assert summary['overhead_ms_p50'] == 15.0
     assert summary['latency_ms_p95'] == pytest.approx(96.0)
+    assert (summary['transport_ms_p50'], summary['handoff_ms_p50'], summary['decode_ms_p50'],
+            summary['output_ms_p50']) == (9.0, 1.0, 2.5, 3.0)
     assert all(math.isnan(v) for v in timing_summary([]).values())
+    assert timing_summary([]).keys() == summary.keys()

@@ -128,10 +128,11 @@ def compressed_to_rgb(msg, max_side=8192):
         raise MessageError(f'payload of {len(data)} bytes (format {msg.format!r}) is neither '
                            'PNG nor JPEG')
     _check_size(size[0], size[1], max_side)
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    # decoded straight to RGB: no BGR image and colour conversion on the way
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
     if image is None:
         raise MessageError(f'corrupt {msg.format or "compressed"} payload ({len(data)} bytes)')
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return image
 
 
 def rgb_to_image(rgb, header):

@@ -39,6 +39,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 # frames whose timings /diagnostics summarises
 TIMING_WINDOW = 600
+# the parts of a frame's pipeline latency, in order (see timing_summary)
+LATENCY_PARTS = ('transport', 'handoff', 'decode', 'engine', 'output')
 
 # name -> (default, description, range or choices)
 PARAMETERS = {
@@ -199,9 +201,10 @@ class DetectorNode(Node):
 
         :param msg: ``sensor_msgs/Image`` or ``sensor_msgs/CompressedImage``
         """
+        received = self.get_clock().now().nanoseconds * 1e-9
         self.stats['last_input'] = time.monotonic()
         if self.sampler.due(conversions.stamp_to_seconds(msg.header.stamp)):
-            self.slot.put(msg)
+            self.slot.put((msg, received, time.perf_counter()))
         else:
             self.stats['skipped'] += 1
 
@@ -242,21 +245,24 @@ class DetectorNode(Node):
 
     def _work(self):
         while self._running:
-            msg = self.slot.take(timeout=0.1)
-            if msg is None:
+            item = self.slot.take(timeout=0.1)
+            if item is None:
                 continue
             try:
-                self.process_frame(msg)
+                self.process_frame(*item)
             except Exception as exc:  # a frame must never take the node down
                 self.stats['bad'] += 1
                 self.warn('frame', f'frame skipped: {exc.__class__.__name__}: {exc}')
 
-    def process_frame(self, msg):
+    def process_frame(self, msg, received, received_perf):
         """
         Process one frame: sample, convert, infer, publish.
 
         :param msg: the image message
+        :param received: ROS time in seconds at which the image callback got it
+        :param received_perf: ``time.perf_counter()`` then
         """
+        taken = time.perf_counter()
         try:
             if isinstance(msg, CompressedImage):
                 rgb = conversions.compressed_to_rgb(msg, self.params['max_image_side'])
@@ -280,14 +286,18 @@ class DetectorNode(Node):
                                        f'next {self.engine.ring.capacity} frames')
         start = time.perf_counter()
         result = self.engine.process(rgb)
-        engine_ms = (time.perf_counter() - start) * 1e3
+        engine_end = time.perf_counter()
         table = self.build_table(result, rgb.shape[:2])
         self.intent_pub.publish(conversions.table_to_cloud(table, msg.header))
-        self.stats['processing_ms'] = (time.perf_counter() - start) * 1e3
+        published = time.perf_counter()
+        self.stats['processing_ms'] = (published - start) * 1e3
         now = self.get_clock().now().nanoseconds * 1e-9
         self.stats['latency_ms'] = (now - stamp) * 1e3
+        parts = ((received - stamp) * 1e3, (taken - received_perf) * 1e3,
+                 (start - taken) * 1e3, (engine_end - start) * 1e3,
+                 (published - engine_end) * 1e3)
         with self._timings_lock:
-            self.timings.append((self.stats['latency_ms'], engine_ms))
+            self.timings.append((self.stats['latency_ms'],) + parts)
         self.stats['processed'] += 1
         if self.image_pub.get_subscription_count():
             self.image_pub.publish(conversions.rgb_to_image(annotate(rgb, table), msg.header))
@@ -358,21 +368,30 @@ def timing_summary(timings):
     Summarise the last frames' timings for ``/diagnostics``.
 
     The node's overhead is what the pipeline latency (publish time minus image stamp) adds to
-    the engine's own time: transport to the node, decoding, sampling, the table and the
-    publish.
+    the engine's own time. Its parts (:data:`LATENCY_PARTS`) are: ``transport``, the stamp to
+    the image callback (serialisation, the middleware, the executor); ``handoff``, the
+    callback to the worker taking the frame; ``decode``, the image conversion and sampling;
+    ``engine``; and ``output``, the table, the cloud and its publish.
 
-    :param timings: ``[(latency_ms, engine_ms), ...]``, one pair per published frame
-    :returns: ``{'latency_ms_p50', 'latency_ms_p95', 'engine_ms_p50', 'overhead_ms_p50'}``,
-        NaN without frames
+    :param timings: ``[(latency_ms, transport_ms, handoff_ms, decode_ms, engine_ms,
+        output_ms), ...]``, one row per published frame
+    :returns: ``{'latency_ms_p50', 'latency_ms_p95', 'engine_ms_p50', 'overhead_ms_p50',
+        'transport_ms_p50', 'handoff_ms_p50', 'decode_ms_p50', 'output_ms_p50'}``, NaN
+        without frames
     """
+    keys = ('latency_ms_p50', 'latency_ms_p95', 'engine_ms_p50', 'overhead_ms_p50') + tuple(
+        f'{part}_ms_p50' for part in LATENCY_PARTS if part != 'engine')
     if not timings:
-        return dict.fromkeys(('latency_ms_p50', 'latency_ms_p95', 'engine_ms_p50',
-                              'overhead_ms_p50'), math.nan)
-    latency, engine = np.array(timings, dtype=np.float64).T
-    return {'latency_ms_p50': float(np.percentile(latency, 50)),
-            'latency_ms_p95': float(np.percentile(latency, 95)),
-            'engine_ms_p50': float(np.percentile(engine, 50)),
-            'overhead_ms_p50': float(np.percentile(latency - engine, 50))}
+        return dict.fromkeys(keys, math.nan)
+    rows = np.array(timings, dtype=np.float64)
+    latency, parts = rows[:, 0], dict(zip(LATENCY_PARTS, rows[:, 1:].T))
+    summary = {'latency_ms_p50': float(np.percentile(latency, 50)),
+               'latency_ms_p95': float(np.percentile(latency, 95)),
+               'engine_ms_p50': float(np.percentile(parts['engine'], 50)),
+               'overhead_ms_p50': float(np.percentile(latency - parts['engine'], 50))}
+    summary.update({f'{part}_ms_p50': float(np.percentile(values, 50))
+                    for part, values in parts.items() if part != 'engine'})
+    return summary
 
 
 def incompatible_qos_message(topic, policy, reliability):

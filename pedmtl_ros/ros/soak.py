@@ -245,7 +245,8 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
     :param warmup_s: seconds not judged
     :param diagnostics: the node's last diagnostics ``{key: value}``
     :returns: a JSON-ready dict with the figures, the node's own timings of its last frames
-        (``node_latency_ms_p50`` ... ``node_overhead_ms_p50``, from its diagnostics) and
+        (``node_latency_ms_p50`` ... ``node_overhead_ms_p50`` and the overhead's parts
+        ``node_transport_ms_p50`` ... ``node_output_ms_p50``, from its diagnostics) and
         ``rss_ok`` / ``latency_ok``
     :raises ValueError: when the run is too short to judge
     """
@@ -256,7 +257,8 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
     # the node's own view of its last frames: publish time minus stamp, and its engine share
     node_timing = {f'node_{key}': float(diagnostics.get(key, 'nan'))
                    for key in ('latency_ms_p50', 'latency_ms_p95', 'engine_ms_p50',
-                               'overhead_ms_p50')}
+                               'overhead_ms_p50', 'transport_ms_p50', 'handoff_ms_p50',
+                               'decode_ms_p50', 'output_ms_p50')}
     return {
         'seconds': seconds, 'rate_hz': rate_hz, 'warmup_s': warmup_s, 'images_sent': sent,
         'clouds_received': len(latencies),
