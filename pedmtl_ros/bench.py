@@ -36,6 +36,37 @@ def _param_mb(*modules):
     return sum(p.numel() * p.element_size() for m in modules for p in m.parameters()) / 2**20
 
 
+def count_flops(model):
+    """
+    Count the floating-point operations of one streaming frame, per head.
+
+    The detector runs once per frame; the intention head projects the new frame's tapped map
+    once (the ring buffer keeps the older projections) and runs the recurrence over the whole
+    window, since the window's first frame changes every frame. When the detector already
+    keeps every core busy, ``1 + intent_share`` bounds the single-shot/detector latency ratio
+    from below at equal throughput per FLOP.
+
+    :param model: a :class:`~pedmtl_ros.model.multitask.MultitaskNet`
+    :returns: ``{'detector_gflop', 'intent_gflop', 'intent_share'}`` (multiply-adds count 2)
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+    parameter = next(model.parameters())
+    grid = model.detector.grid
+    frame = parameter.new_zeros(1, 3, *model.detector.input_size)
+    tap = parameter.new_zeros(1, model.detector.tap_channels, *grid)
+    with torch.inference_mode():
+        with FlopCounterMode(display=False) as counter:
+            model.detector(frame)
+        detector = counter.get_total_flops()
+        with FlopCounterMode(display=False) as counter:
+            gates = model.intent.input_gates(tap)  # [1, 4 * hidden, H, W]
+            window = gates.unsqueeze(1).expand(1, model.config.seq_len, *gates.shape[1:])
+            model.intent.forward_gates(window)
+        intent = counter.get_total_flops()
+    return {'detector_gflop': detector / 1e9, 'intent_gflop': intent / 1e9,
+            'intent_share': intent / detector}
+
+
 def _boxes(count, size, rng):
     h, w = size
     x = rng.uniform(0, w - 40, count)
@@ -178,6 +209,7 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             # medians over every timed frame; in parallel engines detector and intent overlap
             'stages_ms': {name: {stage: float(np.median(v)) for stage, v in found.items()}
                           for name, found in stages.items()},
+            'flops': count_flops(model),
             'param_mb': {'single_shot': _param_mb(model),
                          'sequential': _param_mb(model.detector, sequential)},
             'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
@@ -232,6 +264,13 @@ def format_stages(result):
     for engine, found in result['stages_ms'].items():
         cells = ' | '.join(f'{found[n]:.1f}' if n in found else '-' for n in names)
         lines.append(f'| {engine.replace("_", " ")} | {cells} |')
+    flops = result.get('flops')
+    if flops:
+        lines.append('')
+        lines.append(f'FLOPs per frame: detector {flops["detector_gflop"]:.2f} G, intention '
+                     f'head {flops["intent_gflop"]:.2f} G ({100 * flops["intent_share"]:.0f}% '
+                     f'of the detector): single shot / detector >= '
+                     f'{1 + flops["intent_share"]:.2f} at equal throughput per FLOP')
     return '\n'.join(lines)
 
 

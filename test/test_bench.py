@@ -3,10 +3,11 @@
 import json
 
 from conftest import tiny_config
-from pedmtl_ros.bench import format_stages, format_table, run_bench, write_plot
+from pedmtl_ros.bench import count_flops, format_stages, format_table, run_bench, write_plot
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.cli import main
 from pedmtl_ros.model.multitask import MultitaskNet
+import pytest
 import torch
 
 
@@ -42,7 +43,30 @@ def test_bench_measures_every_variant(tmp_path):
         assert {'trunk', 'detector', 'associate'} <= set(found)
         assert all(v > 0 for v in found.values())
     assert 'intent' in result['stages_ms']['single_shot_optimized']
-    assert format_stages(result).count('\n') == 4
+    assert format_stages(result).count('\n') == 6
+    assert result['flops'] == count_flops(MultitaskNet(tiny_config()))
+
+
+def test_count_flops_runs_the_recurrence_over_the_whole_window():
+    config = tiny_config(seq_len=5)
+    model = MultitaskNet(config)
+    flops = count_flops(model)
+    (h, w), k = model.detector.grid, config.lstm_kernel
+
+    def conv(c_in, c_out, kernel):
+        return 2 * h * w * c_in * c_out * kernel * kernel
+
+    hidden = config.lstm_hidden
+    inputs = (model.detector.tap_channels,) + hidden[:-1]
+    # the new frame's first projection once; every step: the deeper layers' input
+    # convolutions, and the hidden ones after the first step (zero state); then the 1x1 out
+    want = conv(inputs[0], 4 * hidden[0], k)
+    want += config.seq_len * sum(conv(c, 4 * n, k) for c, n in zip(inputs[1:], hidden[1:]))
+    want += (config.seq_len - 1) * sum(conv(n, 4 * n, k) for n in hidden)
+    want += conv(hidden[-1], 2 * model.detector.num_anchors, 1)
+    assert flops['intent_gflop'] * 1e9 == pytest.approx(want, rel=1e-12)
+    assert flops['detector_gflop'] > 0
+    assert flops['intent_share'] == flops['intent_gflop'] / flops['detector_gflop']
 
 
 def test_bench_cli_json(tmp_path, capsys):
