@@ -13,6 +13,7 @@ Detection: VOC all-point AP at IoU 0.5 per class on every sampled test frame.
 """
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -23,13 +24,17 @@ from pedmtl_ros.data.frames import (frame_step, FrameCache, split_videos, video_
                                     window_samples)
 from pedmtl_ros.errors import InputError
 from pedmtl_ros.inference import detections_from_raw
-from pedmtl_ros.metrics import average_precision, binary_metrics, match_detections, roc_curve
+from pedmtl_ros.metrics import (average_precision, binary_metrics, match_detections,
+                                match_in_height_range, roc_curve)
 from pedmtl_ros.model.box_coding import encode_targets
 from pedmtl_ros.model.multitask import intention_probs
 from pedmtl_ros.progress import Progress
 import torch
 
 ROWS = (('all peds', 0.0), ('peds > 120 px', 120.0))
+# pedestrian AP per ground-truth height in source pixels, [low, high): on mini-PIE at 640x360
+# the median visible pedestrian is 26 px tall (PIE's ~80 px at 1920x1080, scaled)
+HEIGHT_BINS = (('< 25 px', 0.0, 25.0), ('25-50 px', 25.0, 50.0), ('>= 50 px', 50.0, math.inf))
 
 
 def parse_layers(text):
@@ -66,7 +71,8 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     :returns: a JSON-ready dict: ``accuracy``, ``f1``, ``auc``, ``balanced_accuracy``,
         ``trivial_accuracy``, ``trivial_f1`` (the all-peds row), ``rows`` (each row's
         metrics), ``map50`` (per class and ``mean``; fully occluded pedestrians are ignored
-        boxes, counted in ``map50_ignored_boxes``), ``roc`` (all-peds curve), and facts
+        boxes, counted in ``map50_ignored_boxes``), ``pedestrian_ap50_by_height`` (AP and
+        ground-truth count per :data:`HEIGHT_BINS` range), ``roc`` (all-peds curve), and facts
     :raises InputError: when the split has no clips with annotations
     """
     from pedmtl_ros.train import default_cache_dir
@@ -86,6 +92,7 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     det_hits = {c: [] for c in range(num_classes)}
     truth_count = dict.fromkeys(range(num_classes), 0)
     ignored = 0  # fully occluded pedestrians: no detection needed, none punished
+    by_height = {name: ([], [], [0]) for name, _, _ in HEIGHT_BINS}  # scores, hits, truths
     # windows per row: (video, end frame, ped id, label)
     rows = {name: window_samples(dataset, videos, split, step, seq, min_height)
             for name, min_height in ROWS}
@@ -123,6 +130,16 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
                     det_hits[c].extend(match_detections(
                         found.boxes.cpu().numpy()[mine], scores, truth,
                         ignore_boxes=gt_px[of_class & hidden]).tolist())
+                    if c != ped_class:
+                        continue
+                    heights = truth[:, 3] - truth[:, 1]
+                    for name, low, high in HEIGHT_BINS:
+                        bin_scores, bin_hits, bin_truths = by_height[name]
+                        bin_truths[0] += int(((heights >= low) & (heights < high)).sum())
+                        bin_scores.extend(scores.tolist())
+                        bin_hits.extend(match_in_height_range(
+                            found.boxes.cpu().numpy()[mine], scores, truth, low, high,
+                            ignore_boxes=gt_px[of_class & hidden]).tolist())
             if bar:
                 bar.update(x.shape[0])
         taps = torch.cat(taps)
@@ -169,6 +186,9 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     result['map50'] = aps
     result['map50_ignored_boxes'] = ignored
     result['pedestrian_ap50'] = aps[PIE_CLASSES[ped_class]]
+    result['pedestrian_ap50_by_height'] = {
+        name: {'ap50': average_precision(bin_scores, bin_hits, truths[0]), 'boxes': truths[0]}
+        for name, (bin_scores, bin_hits, truths) in by_height.items()}
     return result
 
 
@@ -190,6 +210,10 @@ def format_result(result):
                      f'{m["trivial_f1"]:>7.3f}')
     lines.append('detection AP@0.5: ' + ', '.join(f'{k} {v:.3f}'
                                                   for k, v in result['map50'].items()))
+    if result.get('pedestrian_ap50_by_height'):
+        lines.append('pedestrian AP@0.5 by box height: ' + ', '.join(
+            f'{name} {m["ap50"]:.3f} ({m["boxes"]} boxes)'
+            for name, m in result['pedestrian_ap50_by_height'].items()))
     return '\n'.join(lines)
 
 

@@ -141,3 +141,39 @@ def match_detections(det_boxes, det_scores, gt_boxes, iou_threshold=0.5, ignore_
         ignored = iou_matrix(det_boxes, np.asarray(ignore_boxes, np.float64).reshape(-1, 4))
         matched[(matched == 0) & (ignored.max(axis=1) >= iou_threshold)] = -1
     return matched
+
+
+def match_in_height_range(det_boxes, det_scores, gt_boxes, low, high, iou_threshold=0.5,
+                          ignore_boxes=None):
+    """
+    Match detections for AP over the ground truth of heights in ``[low, high)`` (as COCO).
+
+    Ground truth outside the range becomes ignored boxes, and a detection that matches nothing
+    and is itself outside the range is ignored too, so each range is scored on its own objects.
+
+    :param det_boxes: ``[D, 4]`` xyxy pixels
+    :param det_scores: ``[D]``
+    :param gt_boxes: ``[G, 4]`` xyxy pixels
+    :param low: the least height in pixels
+    :param high: the height in pixels the range stops below
+    :param iou_threshold: the IoU a match needs
+    :param ignore_boxes: ``[I, 4]`` boxes ignored whatever their height
+    :returns: ``[D]`` 1 (hit), 0 (false positive) or -1 (ignored)
+    :raises ValueError: when ``high <= low``
+    """
+    if not high > low:
+        raise ValueError(f'height range needs high > low, got [{low}, {high})')
+    det_boxes = np.asarray(det_boxes, dtype=np.float64).reshape(-1, 4)
+    gt_boxes = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 4)
+
+    def inside(boxes):
+        heights = boxes[:, 3] - boxes[:, 1]
+        return (heights >= low) & (heights < high)
+
+    extra = np.zeros((0, 4)) if ignore_boxes is None else np.asarray(
+        ignore_boxes, dtype=np.float64).reshape(-1, 4)
+    keep = inside(gt_boxes)
+    matched = match_detections(det_boxes, det_scores, gt_boxes[keep], iou_threshold,
+                               np.concatenate([extra, gt_boxes[~keep]]))
+    matched[(matched == 0) & ~inside(det_boxes)] = -1
+    return matched

@@ -8,7 +8,7 @@ from pedmtl_ros.cli import main
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import frame_step, split_videos, video_targets
 from pedmtl_ros.data.synthetic import generate, SynthConfig
-from pedmtl_ros.evaluate import evaluate, format_result, parse_layers
+from pedmtl_ros.evaluate import evaluate, format_result, HEIGHT_BINS, parse_layers
 from pedmtl_ros.model.multitask import MultitaskNet
 import pytest
 import torch
@@ -52,6 +52,12 @@ def test_evaluate_trivial_baseline_is_positive_rate(setup):
     videos = [video_targets(dataset, *sv) for sv in split_videos(dataset, 'test')]
     hidden = sum(int(v.hidden[f].sum()) for v in videos for f in v.hidden if f % step == 0)
     assert result['map50_ignored_boxes'] == hidden > 0
+    # the height ranges split the visible pedestrians between them
+    visible = sum(int(((v.labels[f] == 0) & ~v.hidden[f]).sum())
+                  for v in videos for f in v.boxes if f % step == 0)
+    bins = result['pedestrian_ap50_by_height']
+    assert list(bins) == [name for name, _, _ in HEIGHT_BINS]
+    assert sum(m['boxes'] for m in bins.values()) == visible > 0
     text = format_result(result)
     assert 'always-cross acc' in text and 'AUC' in text
 

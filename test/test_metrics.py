@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 from pedmtl_ros.metrics import (auc, average_precision, binary_metrics, match_detections,
-                                roc_curve)
+                                match_in_height_range, roc_curve)
 import pytest
 
 
@@ -72,3 +72,18 @@ def test_average_precision_skips_ignored_detections():
     ap = average_precision([0.9, 0.85, 0.8, 0.7], [1, -1, 0, 1], 2)
     assert ap == pytest.approx(average_precision([0.9, 0.8, 0.7], [1, 0, 1], 2))
     assert ap == pytest.approx(1 / 2 * 1.0 + 1 / 2 * (2 / 3))
+
+
+def test_match_in_height_range_scores_only_its_own_heights():
+    small, tall = [0, 0, 10, 20], [100, 0, 120, 80]  # 20 px and 80 px tall
+    dets = [[0, 0, 10, 20], [100, 0, 120, 80], [200, 0, 210, 20], [300, 0, 320, 80]]
+    scores = [0.9, 0.8, 0.7, 0.6]
+    # [0, 50): the small truth is a hit, the tall one ignored with its detection; of the two
+    # unmatched detections only the small one counts as a false positive
+    assert match_in_height_range(dets, scores, [small, tall], 0, 50).tolist() == [1, -1, 0, -1]
+    assert match_in_height_range(dets, scores, [small, tall], 50, math.inf).tolist() == \
+        [-1, 1, -1, 0]
+    hidden = [[200, 0, 210, 20]]
+    assert match_in_height_range(dets, scores, [small], 0, 50, ignore_boxes=hidden)[2] == -1
+    with pytest.raises(ValueError, match='high > low'):
+        match_in_height_range(dets, scores, [small], 50, 50)
