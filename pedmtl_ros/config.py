@@ -19,6 +19,8 @@ PIE_CLASSES = ('pedestrian', 'crosswalk', 'vehicle', 'traffic_light')
 INTENT_NOT_CROSSING = 0
 INTENT_CROSSING = 1
 INTENT_UNKNOWN = 255
+# the Fast DDS profile in config/ for raw images over the default 512 KiB shared-memory segment
+LARGE_IMAGES_PROFILE = 'fastdds_large_images.xml'
 
 
 def config_dir():

@@ -2,13 +2,14 @@
 
 import json
 import os
+from pathlib import Path
 
 from conftest import tiny_config
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.data.bags import make_pie_bag
 from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.model.multitask import MultitaskNet
-from pedmtl_ros.ros.demo import run_demo, summarize
+from pedmtl_ros.ros.demo import node_environment, run_demo, summarize
 from pedmtl_ros.schema import intent_table
 import pytest
 import torch
@@ -46,3 +47,24 @@ def test_demo_summarize_counts_matches_and_intention():
     assert summary['intention_accuracy'] == 1.0 and summary['recall_at_iou50'] == 0.5
     assert summary['latency_ms_p50'] == pytest.approx(50.0)
     assert summary['node_dropped'] == '3'
+
+
+def test_demo_summarize_lists_each_frame_latency_and_the_slowest():
+    outputs = {t: (intent_table(0), 10.0 + t + delay)
+               for t, delay in zip(range(8), [0.05, 0.06, 0.9, 0.05, 0.3, 0.05, 0.05, 0.07])}
+    sent = {float(t): 10.0 + t for t in range(8)}
+    summary = summarize(outputs, {}, sent, {})
+    assert [round(ms) for _, ms in summary['latency_ms_per_frame']] == \
+        [50, 60, 900, 50, 300, 50, 50, 70]
+    slowest = summary['slowest_frames']
+    assert [(s['output'], s['stamp']) for s in slowest[:3]] == [(2, 2.0), (4, 4.0), (7, 7.0)]
+    assert len(slowest) == 5 and slowest[0]['latency_ms'] == pytest.approx(900.0)
+
+
+def test_demo_node_environment_adds_the_large_images_profile_unless_set():
+    env = node_environment({'PATH': '/bin'})
+    assert env['PATH'] == '/bin'
+    assert Path(env['FASTRTPS_DEFAULT_PROFILES_FILE']).is_file()
+    assert env['FASTRTPS_DEFAULT_PROFILES_FILE'].endswith('fastdds_large_images.xml')
+    mine = {'FASTDDS_DEFAULT_PROFILES_FILE': '/mine.xml'}
+    assert node_environment(mine) == mine and node_environment(mine) is not mine

@@ -8,7 +8,8 @@ import numpy as np
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.ros.conversions import (cloud_to_table, INTENT_FIELDS, make_header, rgb_to_image,
                                         stamp_to_seconds)
-from pedmtl_ros.ros.detector_node import PARAMETERS, timing_summary
+from pedmtl_ros.ros.detector_node import (FASTDDS_DEFAULT_SEGMENT, large_image_warning,
+                                          PARAMETERS, timing_summary)
 import pytest
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
 from ros_harness import Harness, NODE, start_node
@@ -393,3 +394,28 @@ def test_timing_summary_overhead_is_latency_minus_engine():
             summary['output_ms_p50']) == (9.0, 1.0, 2.5, 3.0)
     assert all(math.isnan(v) for v in timing_summary([]).values())
     assert timing_summary([]).keys() == summary.keys()
+
+
+def test_large_image_warning_only_for_fastdds_defaults_and_big_frames():
+    raw = 640 * 360 * 3
+    text = large_image_warning(raw, 'rmw_fastrtps_cpp', {})
+    assert '675 KiB' in text and '512 KiB' in text and 'fastdds_large_images.xml' in text
+    assert '\n' not in text
+    assert large_image_warning(FASTDDS_DEFAULT_SEGMENT, 'rmw_fastrtps_cpp', {}) is None
+    assert large_image_warning(raw, 'rmw_cyclonedds_cpp', {}) is None
+    for name in ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE'):
+        assert large_image_warning(raw, 'rmw_fastrtps_cpp', {name: '/my.xml'}) is None
+
+
+def test_large_images_profile_grows_the_shared_memory_segment():
+    import xml.etree.ElementTree as ET
+    from pedmtl_ros.config import config_dir, LARGE_IMAGES_PROFILE
+    ns = {'f': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    root = ET.parse(config_dir() / LARGE_IMAGES_PROFILE).getroot()
+    shm = [t for t in root.iterfind('f:transport_descriptors/f:transport_descriptor', ns)
+           if t.findtext('f:type', namespaces=ns) == 'SHM']
+    assert int(shm[0].findtext('f:segment_size', namespaces=ns)) >= 16 * 640 * 360 * 3
+    participant = root.find('f:participant', ns)
+    assert participant.get('is_default_profile') == 'true'
+    used = [t.text for t in participant.iterfind('f:rtps/f:userTransports/f:transport_id', ns)]
+    assert shm[0].findtext('f:transport_id', namespaces=ns) in used and len(used) == 2

@@ -20,6 +20,7 @@ import time
 import cv2
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
+from pedmtl_ros.config import config_dir, LARGE_IMAGES_PROFILE
 from pedmtl_ros.data.bags import read_bag, table_from_cloud, TRUTH_TOPIC
 from pedmtl_ros.errors import InputError
 from pedmtl_ros.ros.conversions import cloud_to_table, image_to_rgb, stamp_to_seconds
@@ -30,11 +31,12 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, PointCloud2
 
 
-def launch_node(params):
+def launch_node(params, env=None):
     """
     Start ``detector_node`` (the installed executable beside this one, else the module).
 
     :param params: ``{name: value}`` passed as ``-p name:=value``
+    :param env: the node's environment (default: this process's)
     :returns: ``(process, log)``: the ``Popen`` and a list that collects its output lines
     """
     here = Path(sys.argv[0]).resolve().parent
@@ -44,10 +46,27 @@ def launch_node(params):
     command += ['--ros-args'] + [arg for name, value in params.items()
                                  for arg in ('-p', f'{name}:={value}')]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                               text=True)
+                               text=True, env=env)
     log = []
     threading.Thread(target=lambda: log.extend(process.stdout), daemon=True).start()
     return process, log
+
+
+def node_environment(environ):
+    """
+    Give the demo's node the shipped Fast DDS profile for large images, unless one is set.
+
+    The demo subscribes to the raw annotated images (691 KiB a frame), which overflow Fast
+    DDS's default shared-memory segment and stall the intent stream
+    (:func:`~pedmtl_ros.ros.detector_node.large_image_warning`).
+
+    :param environ: this process's environment
+    :returns: the node's environment (a new dict)
+    """
+    env = dict(environ)
+    if not (env.get('FASTRTPS_DEFAULT_PROFILES_FILE') or env.get('FASTDDS_DEFAULT_PROFILES_FILE')):
+        env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(config_dir() / LARGE_IMAGES_PROFILE)
+    return env
 
 
 def stop_node(process, timeout=20.0):
@@ -107,14 +126,18 @@ def summarize(outputs, truth, sent, diagnostics):
     :param truth: ``{stamp: table}`` from ``/pie/ground_truth``
     :param sent: ``{stamp: publish_wall_time}`` of the images
     :param diagnostics: the last ``{key: value}`` of the node's diagnostics
-    :returns: a JSON-ready dict
+    :returns: a JSON-ready dict; ``latency_ms_per_frame`` lists ``[stamp, ms]`` of every
+        output frame in stamp order, ``slowest_frames`` the five slowest of them with their
+        position among the outputs
     """
     detections = matched = correct = known = 0
     id_pairs = []
     latencies = []
+    per_frame = []
     for stamp, (table, received) in sorted(outputs.items()):
         if stamp in sent:
             latencies.append((received - sent[stamp]) * 1e3)
+            per_frame.append([stamp, latencies[-1]])
         detections += len(table)
         gt = truth.get(stamp)
         if gt is None or not len(table) or not len(gt):
@@ -144,6 +167,11 @@ def summarize(outputs, truth, sent, diagnostics):
         'intention_accuracy': correct / known if known else math.nan,
         'id_switches': count_id_switches(id_pairs),
         'latency_ms_p50': _percentile(latencies, 50), 'latency_ms_p95': _percentile(latencies, 95),
+        'slowest_frames': [{'output': int(i), 'stamp': per_frame[i][0],
+                            'latency_ms': per_frame[i][1]}
+                           for i in np.argsort([-ms for _, ms in per_frame],
+                                               kind='stable')[:5]],
+        'latency_ms_per_frame': per_frame,
         'node_dropped': diagnostics.get('dropped'), 'node_skipped_by_rate':
             diagnostics.get('skipped_by_rate'), 'node_processing_ms':
             diagnostics.get('processing_ms')}
@@ -182,7 +210,7 @@ def run_demo(bag, out_dir, checkpoint=None, rate=1.0, quiet=False, startup_s=90.
     params = {'transport': 'compressed' if compressed else 'raw', 'reliability': 'reliable'}
     if checkpoint:
         params['checkpoint'] = checkpoint
-    node, node_log = launch_node(params)
+    node, node_log = launch_node(params, node_environment(os.environ))
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
     demo = rclpy.create_node('pedmtl_demo_planner', context=context)
@@ -249,12 +277,18 @@ def run_demo(bag, out_dir, checkpoint=None, rate=1.0, quiet=False, startup_s=90.
 
 def format_summary(summary, title='demo summary'):
     """
-    Render a summary dict, one ``key: value`` line each.
+    Render a summary dict, one ``key: value`` line each (per-frame lists stay in the JSON).
 
     :param summary: the dict of :func:`summarize` (or of the soak)
     :param title: the first line
     :returns: a multi-line string
     """
     def fmt(value):
-        return f'{value:.3f}' if isinstance(value, float) else str(value)
-    return '\n'.join([title] + [f'  {k}: {fmt(v)}' for k, v in summary.items()])
+        if isinstance(value, float):
+            return f'{value:.3f}'
+        if isinstance(value, list) and value and isinstance(value[0], dict):
+            return '; '.join(', '.join(f'{k} {fmt(v)}' for k, v in item.items())
+                             for item in value)
+        return str(value)
+    shown = {k: v for k, v in summary.items() if k != 'latency_ms_per_frame'}
+    return '\n'.join([title] + [f'  {k}: {fmt(v)}' for k, v in shown.items()])

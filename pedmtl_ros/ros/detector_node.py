@@ -8,6 +8,7 @@ newest frame to a worker thread, which samples by stamp, converts, runs the stre
 
 from collections import deque
 import math
+import os
 import sys
 import threading
 import time
@@ -17,7 +18,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
 import numpy as np
 from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
-from pedmtl_ros.config import INTENT_CROSSING, INTENT_UNKNOWN
+from pedmtl_ros.config import INTENT_CROSSING, INTENT_UNKNOWN, LARGE_IMAGES_PROFILE
 from pedmtl_ros.engine import StreamingEngine
 from pedmtl_ros.errors import MessageError, PedmtlError
 from pedmtl_ros.geometry import (ground_points, PIE_CAMERA_HEIGHT_M, PIE_CAMERA_PITCH_DEG,
@@ -41,6 +42,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 TIMING_WINDOW = 600
 # the parts of a frame's pipeline latency, in order (see timing_summary)
 LATENCY_PARTS = ('transport', 'handoff', 'decode', 'engine', 'output')
+# Fast DDS's default shared-memory segment of a participant, in bytes
+FASTDDS_DEFAULT_SEGMENT = 512 * 1024
 
 # name -> (default, description, range or choices)
 PARAMETERS = {
@@ -167,6 +170,7 @@ class DetectorNode(Node):
         self.timings = deque(maxlen=TIMING_WINDOW)
         self._timings_lock = threading.Lock()  # the worker appends, the timer reads
         self._warned = {}
+        self._large_images_checked = False
         input_qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=1,
             reliability=(ReliabilityPolicy.RELIABLE if p['reliability'] == 'reliable'
@@ -300,7 +304,14 @@ class DetectorNode(Node):
             self.timings.append((self.stats['latency_ms'],) + parts)
         self.stats['processed'] += 1
         if self.image_pub.get_subscription_count():
-            self.image_pub.publish(conversions.rgb_to_image(annotate(rgb, table), msg.header))
+            image = conversions.rgb_to_image(annotate(rgb, table), msg.header)
+            if not self._large_images_checked:
+                self._large_images_checked = True
+                text = large_image_warning(len(image.data),
+                                           rclpy.get_rmw_implementation_identifier(), os.environ)
+                if text:
+                    self.get_logger().warning(text)
+            self.image_pub.publish(image)
         if self.marker_pub.get_subscription_count():
             self.marker_pub.publish(markers(table, msg.header))
 
@@ -392,6 +403,31 @@ def timing_summary(timings):
     summary.update({f'{part}_ms_p50': float(np.percentile(values, 50))
                     for part, values in parts.items() if part != 'engine'})
     return summary
+
+
+def large_image_warning(nbytes, rmw, environ):
+    """
+    Explain why raw annotated images can stall ``/pedestrians/intent`` under Fast DDS defaults.
+
+    A message larger than the publishing participant's shared-memory segment fills it while a
+    viewer holds the message's fragments; the node's other samples, the intent clouds among
+    them, are then dropped and resent late by the reliable protocol (measured: stalls of
+    0.5-1 s for a planner in another process).
+
+    :param nbytes: the annotated image's data size
+    :param rmw: the RMW implementation's identifier
+    :param environ: the process environment (a profile file there means DDS is configured)
+    :returns: one line, or ``None`` when it does not apply
+    """
+    configured = environ.get('FASTRTPS_DEFAULT_PROFILES_FILE') or \
+        environ.get('FASTDDS_DEFAULT_PROFILES_FILE')
+    if rmw != 'rmw_fastrtps_cpp' or nbytes <= FASTDDS_DEFAULT_SEGMENT or configured:
+        return None
+    return (f'/pedestrians/image_annotated frames are {nbytes / 1024:.0f} KiB, more than Fast '
+            f'DDS default of {FASTDDS_DEFAULT_SEGMENT // 1024} KiB for the shared-memory segment: '
+            'while a viewer subscribes, /pedestrians/intent can stall for up to a second; '
+            'export FASTRTPS_DEFAULT_PROFILES_FILE=<prefix>/share/pedmtl_ros/config/'
+            f'{LARGE_IMAGES_PROFILE} before starting the node (reported once)')
 
 
 def incompatible_qos_message(topic, policy, reliability):
