@@ -326,7 +326,7 @@ def cmd_soak(args):
     from pedmtl_ros.ros.demo import format_summary
     from pedmtl_ros.ros.soak import run_soak
     summary = run_soak(args.bag, args.out, args.seconds, args.rate, args.warmup,
-                       args.checkpoint)
+                       args.checkpoint, annotated=args.annotated)
     print(format_summary(summary, 'soak summary'))
     print(f'wrote {Path(args.out) / "soak.json"} and {Path(args.out) / "soak.png"}')
     return 0 if summary['passed'] else 1
@@ -502,6 +502,8 @@ def build_parser():
     soak.add_argument('--warmup', type=float, help='seconds not judged (10%%, at least 5)')
     soak.add_argument('--out', default='out', help='where soak.json and soak.png go (out/)')
     soak.add_argument('--checkpoint', help='default: the shipped demo weights')
+    soak.add_argument('--annotated', action='store_true',
+                      help='also subscribe to /pedestrians/image_annotated, as RViz would')
     soak.set_defaults(func=cmd_soak)
 
     bench = verbs.add_parser('bench', help='latency of single shot against sequential')

@@ -80,10 +80,12 @@ def test_run_soak_streams_through_the_node(tmp_path, monkeypatch):
     checkpoint = tmp_path / 'tiny.safetensors'
     save_checkpoint(checkpoint, MultitaskNet(tiny_config()), fps=10.0)
     summary = run_soak(bag, tmp_path / 'out', seconds=6.0, rate_hz=30.0, warmup_s=1.0,
-                       checkpoint=checkpoint, log=lambda _: None)
+                       checkpoint=checkpoint, log=lambda _: None, annotated=True)
     assert summary['node_exit_code'] == 0 and summary['node_alive_at_end']
     assert summary['images_sent'] == pytest.approx(180, abs=3)
     assert summary['clouds_received'] > 30  # sampled at 10 fps for 6 s
+    # the viewer's subscription makes the node annotate and publish its frames too
+    assert summary['annotated_images_received'] > 20
     assert 0 < summary['node_engine_ms_p50'] <= summary['node_latency_ms_p50']
     record = json.loads((tmp_path / 'out' / 'soak.json').read_text())
     assert record['summary']['images_sent'] == summary['images_sent']

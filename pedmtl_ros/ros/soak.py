@@ -135,7 +135,7 @@ def _image_messages(bag):
 
 
 def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoint=None,
-             startup_s=90.0, log=print):
+             startup_s=90.0, log=print, annotated=False):
     """
     Run the soak and write ``soak.json`` and ``soak.png``.
 
@@ -147,6 +147,8 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     :param checkpoint: the node's checkpoint (default: the shipped demo weights)
     :param startup_s: seconds to wait for the node
     :param log: where a line per minute goes
+    :param annotated: also subscribe to ``/pedestrians/image_annotated`` (reliable, depth 10),
+        as a viewer such as RViz does, and count the images in ``annotated_images_received``
     :returns: the summary dict (also in ``soak.json``); ``passed`` says whether all bars held
     :raises InputError: when the bag has no images or the node does not start
     """
@@ -179,6 +181,10 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     node.create_subscription(PointCloud2, '/pedestrians/intent', on_intent,
                              QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
+    viewed = [0]
+    if annotated:
+        node.create_subscription(Image, '/pedestrians/image_annotated',
+                                 lambda _: viewed.__setitem__(0, viewed[0] + 1), 10)
     publisher = node.create_publisher(kind, topic, QoSProfile(
         depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
     samples = {'t': [], 'rss_mb': [], 'sent': []}
@@ -220,6 +226,8 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     summary = summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s,
                         diagnostics)
     summary.update(node_alive_at_end=alive, node_exit_code=process.returncode)
+    if annotated:
+        summary['annotated_images_received'] = viewed[0]
     summary['passed'] = bool(summary['rss_ok'] and summary['latency_ok'] and alive and
                              process.returncode == 0)
     seconds_run = len(samples['t'])
