@@ -3,7 +3,7 @@
   Fast DDS (rmw_fastrtps_cpp) profile for raw 640x360 images and larger on one host.
 
   The default shared-memory segment of a participant is 512 KiB. A raw bgr8 frame at
-  640x360 is 691 KiB, so while a viewer holds its fragments the segment fills, and every
+  640x360 is 675 KiB, so while a viewer holds its fragments the segment fills, and every
   other sample of that participant (the /pedestrians/intent clouds too) is dropped and
   resent by the reliable protocol later: planners see stalls of up to a second.
   A 16 MiB segment holds a couple of dozen such frames.

@@ -23,6 +23,18 @@ INTENT_UNKNOWN = 255
 LARGE_IMAGES_PROFILE = 'fastdds_large_images.xml'
 
 
+def dds_profile_set(environ):
+    """
+    Tell whether an environment points Fast DDS at a profile file of its own.
+
+    :param environ: a process environment
+    :returns: ``True`` when ``FASTRTPS_DEFAULT_PROFILES_FILE`` (Fast DDS 2) or
+        ``FASTDDS_DEFAULT_PROFILES_FILE`` (Fast DDS 3) is set and not empty
+    """
+    return bool(environ.get('FASTRTPS_DEFAULT_PROFILES_FILE') or
+                environ.get('FASTDDS_DEFAULT_PROFILES_FILE'))
+
+
 def config_dir():
     """
     Locate the package's ``config/`` directory without ROS.

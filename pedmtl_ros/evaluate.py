@@ -126,10 +126,10 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
                     truth = gt_px[of_class & ~hidden]
                     truth_count[c] += len(truth)
                     scores = found.scores.cpu().numpy()[mine]
+                    boxes = found.boxes.cpu().numpy()[mine]
                     det_scores[c].extend(scores.tolist())
                     det_hits[c].extend(match_detections(
-                        found.boxes.cpu().numpy()[mine], scores, truth,
-                        ignore_boxes=gt_px[of_class & hidden]).tolist())
+                        boxes, scores, truth, ignore_boxes=gt_px[of_class & hidden]).tolist())
                     if c != ped_class:
                         continue
                     heights = truth[:, 3] - truth[:, 1]
@@ -138,7 +138,7 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
                         bin_truths[0] += int(((heights >= low) & (heights < high)).sum())
                         bin_scores.extend(scores.tolist())
                         bin_hits.extend(match_in_height_range(
-                            found.boxes.cpu().numpy()[mine], scores, truth, low, high,
+                            boxes, scores, truth, low, high,
                             ignore_boxes=gt_px[of_class & hidden]).tolist())
             if bar:
                 bar.update(x.shape[0])

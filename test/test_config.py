@@ -3,7 +3,7 @@
 import dataclasses
 
 from conftest import REPO, tiny_config
-from pedmtl_ros.config import config_dir, ModelConfig, preset, read_names
+from pedmtl_ros.config import config_dir, dds_profile_set, ModelConfig, preset, read_names
 from pedmtl_ros.errors import ConfigError
 import pytest
 
@@ -62,3 +62,9 @@ def test_shipped_names_match_paper_classes():
     names = read_names(config_dir() / 'pedmtl-yolov2.names')
     assert names == preset('paper').class_names
     assert read_names(config_dir() / 'pedmtl-yolov2-edge.names') == names
+
+
+def test_dds_profile_set_reads_either_fast_dds_variable():
+    assert not dds_profile_set({}) and not dds_profile_set({'FASTRTPS_DEFAULT_PROFILES_FILE': ''})
+    assert dds_profile_set({'FASTRTPS_DEFAULT_PROFILES_FILE': '/a.xml'})
+    assert dds_profile_set({'FASTDDS_DEFAULT_PROFILES_FILE': '/b.xml'})

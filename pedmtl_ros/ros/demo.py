@@ -20,7 +20,7 @@ import time
 import cv2
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
-from pedmtl_ros.config import config_dir, LARGE_IMAGES_PROFILE
+from pedmtl_ros.config import config_dir, dds_profile_set, LARGE_IMAGES_PROFILE
 from pedmtl_ros.data.bags import read_bag, table_from_cloud, TRUTH_TOPIC
 from pedmtl_ros.errors import InputError
 from pedmtl_ros.ros.conversions import cloud_to_table, image_to_rgb, stamp_to_seconds
@@ -56,7 +56,7 @@ def node_environment(environ):
     """
     Give the demo's node the shipped Fast DDS profile for large images, unless one is set.
 
-    The demo subscribes to the raw annotated images (691 KiB a frame), which overflow Fast
+    The demo subscribes to the raw annotated images (675 KiB a frame), which overflow Fast
     DDS's default shared-memory segment and stall the intent stream
     (:func:`~pedmtl_ros.ros.detector_node.large_image_warning`).
 
@@ -64,7 +64,7 @@ def node_environment(environ):
     :returns: the node's environment (a new dict)
     """
     env = dict(environ)
-    if not (env.get('FASTRTPS_DEFAULT_PROFILES_FILE') or env.get('FASTDDS_DEFAULT_PROFILES_FILE')):
+    if not dds_profile_set(env):
         env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(config_dir() / LARGE_IMAGES_PROFILE)
     return env
 

@@ -18,7 +18,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
 import numpy as np
 from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
-from pedmtl_ros.config import INTENT_CROSSING, INTENT_UNKNOWN, LARGE_IMAGES_PROFILE
+from pedmtl_ros.config import (dds_profile_set, INTENT_CROSSING, INTENT_UNKNOWN,
+                               LARGE_IMAGES_PROFILE)
 from pedmtl_ros.engine import StreamingEngine
 from pedmtl_ros.errors import MessageError, PedmtlError
 from pedmtl_ros.geometry import (ground_points, PIE_CAMERA_HEIGHT_M, PIE_CAMERA_PITCH_DEG,
@@ -419,9 +420,7 @@ def large_image_warning(nbytes, rmw, environ):
     :param environ: the process environment (a profile file there means DDS is configured)
     :returns: one line, or ``None`` when it does not apply
     """
-    configured = environ.get('FASTRTPS_DEFAULT_PROFILES_FILE') or \
-        environ.get('FASTDDS_DEFAULT_PROFILES_FILE')
-    if rmw != 'rmw_fastrtps_cpp' or nbytes <= FASTDDS_DEFAULT_SEGMENT or configured:
+    if rmw != 'rmw_fastrtps_cpp' or nbytes <= FASTDDS_DEFAULT_SEGMENT or dds_profile_set(environ):
         return None
     return (f'/pedestrians/image_annotated frames are {nbytes / 1024:.0f} KiB, more than Fast '
             f'DDS default of {FASTDDS_DEFAULT_SEGMENT // 1024} KiB for the shared-memory segment: '
