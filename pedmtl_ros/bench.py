@@ -27,7 +27,7 @@ import numpy as np
 from pedmtl_ros.config import preset
 from pedmtl_ros.engine import StreamingEngine
 from pedmtl_ros.inference import detect, detections_from_raw, preprocess
-from pedmtl_ros.model.multitask import associate, MultitaskNet
+from pedmtl_ros.model.multitask import MultitaskNet
 from pedmtl_ros.model.sequential import SequentialIntent, SequentialStream
 import torch
 
@@ -67,6 +67,55 @@ def count_flops(model):
             'intent_share': intent / detector}
 
 
+def scene_region(raw, num_anchors, pedestrian_class, count, seed=0):
+    """
+    Build a region output holding ``count`` confident, separate pedestrians.
+
+    The bench's weights are random and detect nothing meaningful, so each frame's region
+    output is replaced by this one after the real head has run: the engine's decode, NMS,
+    association and per-pedestrian records then handle ``count`` pedestrians in view.
+    They sit on anchor 0 of cells two apart in both directions, with boxes a twentieth of the
+    anchor, so no two overlap and NMS keeps them all.
+
+    :param raw: ``[1, A * (5 + C), H, W]``, a real head output (shape, dtype, device kept)
+    :param num_anchors: ``A``
+    :param pedestrian_class: the pedestrian class id
+    :param count: pedestrians to place
+    :param seed: the seed choosing their cells
+    :returns: ``[1, A * (5 + C), H, W]``
+    :raises ValueError: when ``count`` is negative or more than the cells two apart
+    """
+    _, channels, h, w = raw.shape
+    rows, cols = np.meshgrid(np.arange(0, h, 2), np.arange(0, w, 2), indexing='ij')
+    if not 0 <= count <= rows.size:
+        raise ValueError(f'{count} pedestrians do not fit {rows.size} separate cells')
+    chosen = np.random.default_rng(seed).choice(rows.size, count, replace=False)
+    r = torch.as_tensor(rows.ravel()[chosen], device=raw.device)
+    c = torch.as_tensor(cols.ravel()[chosen], device=raw.device)
+    out = torch.full_like(raw, -20.0)
+    view = out.view(1, num_anchors, channels // num_anchors, h, w)  # [1, A, 5 + C, H, W]
+    view[0, 0, 0:2, r, c] = 0.0  # centred in the cell
+    view[0, 0, 2:4, r, c] = -3.0  # exp(-3): a twentieth of the anchor
+    view[0, 0, 4, r, c] = 10.0  # objectness
+    view[0, 0, 5 + pedestrian_class, r, c] = 10.0
+    return out
+
+
+class _SceneDetector:
+    """An engine's detector whose region output is swapped for a scene after it has run."""
+
+    def __init__(self, detector):
+        self._detector = detector
+        self.scene = None
+
+    def __getattr__(self, name):
+        return getattr(self._detector, name)
+
+    def rest(self, cache):
+        raw = self._detector.rest(cache)  # the real cost is paid
+        return raw if self.scene is None else self.scene
+
+
 def _boxes(count, size, rng):
     h, w = size
     x = rng.uniform(0, w - 40, count)
@@ -88,7 +137,10 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     :param vgg_divisor: 1 for VGG16 in the sequential branch, 4 for the reduced variant
     :param checkpoint: a checkpoint to time instead of a fresh ``config`` model
     :param log: where progress goes
-    :returns: the JSON-ready result (median and p95 in ms per variant and count)
+    :returns: the JSON-ready result (median and p95 in ms per variant and count). Each
+        single-shot engine sees ``peds`` pedestrians a frame (:func:`scene_region`); a
+        row's ``postprocess_ms`` is the optimized engine's median for decode, NMS,
+        association and records, the only stage that depends on the count
     """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -105,8 +157,11 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     parallel = StreamingEngine(model, device, conf_threshold=0.25)
     serial = StreamingEngine(model, device, conf_threshold=0.25, parallel=False)
     optimized = StreamingEngine(model, device, conf_threshold=0.25, optimize=True)
+    detector_optimized = optimized.detector
+    scenes = [_SceneDetector(engine.detector) for engine in (parallel, serial, optimized)]
+    for engine, scene in zip((parallel, serial, optimized), scenes):
+        engine.detector = scene
     sync = torch.cuda.synchronize if str(device).startswith('cuda') else (lambda: None)
-    grid = model.detector.grid
     results = []
     frame_index = [0]
 
@@ -122,22 +177,21 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     def single_shot(engine, count, name):
         def run():
             result = engine.process(next_frame())
+            if len(result.pedestrians) != count:
+                raise RuntimeError(f'{name} saw {len(result.pedestrians)} pedestrians, '
+                                   f'not {count}')
             if recording[0]:
                 for stage, (begin, end) in result.timings.items():
                     stages[name].setdefault(stage, []).append((end - begin) * 1e3)
-            cells = torch.stack([torch.randint(0, grid[0], (count,)),
-                                 torch.randint(0, grid[1], (count,)),
-                                 torch.randint(0, model.detector.num_anchors, (count,))], 1)
-            p = torch.rand(model.detector.num_anchors, *grid)
-            associate(cells.to(p.device), p)
+                    per_count[name].setdefault(stage, []).append((end - begin) * 1e3)
             return result
         return run
 
     def optimized_detector():
         with torch.inference_mode():
-            x = preprocess(next_frame(), optimized.detector.input_size, device).contiguous(
+            x = preprocess(next_frame(), detector_optimized.input_size, device).contiguous(
                 memory_format=torch.channels_last)
-            detections_from_raw(optimized.detector(x), optimized.detector, size, 0.25, 0.45)
+            detections_from_raw(detector_optimized(x), detector_optimized, size, 0.25, 0.45)
 
     def sequential_run(count):
         boxes = _boxes(count, size, rng)
@@ -149,7 +203,13 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             stream.process(image, boxes, tracks)
         return run
 
+    with torch.inference_mode():
+        template = model.detector(preprocess(frames[0], model.detector.input_size, device))
     for count in peds:
+        for scene in scenes:
+            scene.scene = scene_region(template, model.detector.num_anchors,
+                                       model.config.pedestrian_class, count, seed)
+        per_count = {name: {} for name in stages}
         # fill every engine's window and every track's cache first
         for _ in range(model.config.seq_len):
             parallel.process(next_frame())
@@ -179,6 +239,7 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
         for name, values in times.items():
             row[f'{name}_ms'] = float(np.median(values))
             row[f'{name}_p95_ms'] = float(np.percentile(values, 95))
+        row['postprocess_ms'] = float(np.median(per_count['single_shot_optimized']['associate']))
         results.append(row)
         log(f'{count:3d} peds: detector {row["detector_ms"]:.1f} ms (optimized '
             f'{row["detector_optimized_ms"]:.1f}), single shot '
@@ -264,6 +325,16 @@ def format_stages(result):
     for engine, found in result['stages_ms'].items():
         cells = ' | '.join(f'{found[n]:.1f}' if n in found else '-' for n in names)
         lines.append(f'| {engine.replace("_", " ")} | {cells} |')
+    rows = result['results']
+    if len(rows) > 1 and 'postprocess_ms' in rows[0]:
+        first, last = rows[0], rows[-1]
+        growth = (last['postprocess_ms'] - first['postprocess_ms']) / \
+            first['single_shot_optimized_ms']
+        lines.append('')
+        lines.append(f'per-pedestrian stage (decode, NMS, association, records; optimized): '
+                     f'{first["postprocess_ms"]:.2f} ms at {first["peds"]} peds, '
+                     f'{last["postprocess_ms"]:.2f} ms at {last["peds"]}: '
+                     f'{100 * growth:+.2f}% of the optimized single shot at {first["peds"]}')
     flops = result.get('flops')
     if flops:
         lines.append('')

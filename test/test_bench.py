@@ -3,7 +3,8 @@
 import json
 
 from conftest import tiny_config
-from pedmtl_ros.bench import count_flops, format_stages, format_table, run_bench, write_plot
+from pedmtl_ros.bench import (count_flops, format_stages, format_table, run_bench, scene_region,
+                              write_plot)
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.cli import main
 from pedmtl_ros.model.multitask import MultitaskNet
@@ -26,6 +27,7 @@ def test_bench_measures_every_variant(tmp_path):
         for name in ('detector', 'single_shot', 'single_shot_serial', 'detector_optimized',
                      'single_shot_optimized', 'sequential'):
             assert row[f'{name}_ms'] > 0 and row[f'{name}_p95_ms'] >= row[f'{name}_ms']
+        assert 0 < row['postprocess_ms'] < row['single_shot_optimized_ms']
     assert set(result) >= {'config', 'device', 'threads', 'results', 'param_mb', 'peak_rss_mb'}
     from pedmtl_ros.model.sequential import SequentialIntent
     detector = MultitaskNet(tiny_config()).detector
@@ -43,7 +45,11 @@ def test_bench_measures_every_variant(tmp_path):
         assert {'trunk', 'detector', 'associate'} <= set(found)
         assert all(v > 0 for v in found.values())
     assert 'intent' in result['stages_ms']['single_shot_optimized']
-    assert format_stages(result).count('\n') == 6
+    stages = format_stages(result)
+    assert stages.count('\n') == 8
+    first, last = result['results'][0], result['results'][-1]
+    growth = (last['postprocess_ms'] - first['postprocess_ms']) / first['single_shot_optimized_ms']
+    assert f'{100 * growth:+.2f}% of the optimized single shot at 0' in stages
     assert result['flops'] == count_flops(MultitaskNet(tiny_config()))
 
 
@@ -77,3 +83,26 @@ def test_bench_cli_json(tmp_path, capsys):
     assert list(data['results'][0])[:5] == ['peds', 'detector_ms', 'detector_p95_ms',
                                             'single_shot_ms', 'single_shot_p95_ms']
     assert main(['bench', '--peds', 'a,b']) == 2
+
+
+def test_scene_region_holds_count_separate_pedestrians():
+    from pedmtl_ros.inference import detections_from_raw
+    model = MultitaskNet(tiny_config()).eval()
+    detector = model.detector
+    h, w = detector.grid
+    raw = torch.zeros(1, detector.num_anchors * (5 + detector.num_classes), h, w)
+    ped = model.config.pedestrian_class
+    for count in (0, 1, 3):
+        found = detections_from_raw(scene_region(raw, detector.num_anchors, ped, count),
+                                    detector, (360, 640), 0.25, 0.45)
+        assert len(found.boxes) == count and (found.labels == ped).all()
+        assert (found.scores > 0.99).all()
+        cells = {tuple(c) for c in found.cells.tolist()}
+        assert len(cells) == count and all(i % 2 == 0 and j % 2 == 0 and k == 0
+                                           for i, j, k in cells)
+    # the same seed places the same cells
+    a = scene_region(raw, detector.num_anchors, ped, 2, seed=4)
+    assert torch.equal(a, scene_region(raw, detector.num_anchors, ped, 2, seed=4))
+    fits = ((h + 1) // 2) * ((w + 1) // 2)
+    with pytest.raises(ValueError, match='do not fit'):
+        scene_region(raw, detector.num_anchors, ped, fits + 1)
