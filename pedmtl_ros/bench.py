@@ -331,10 +331,12 @@ def format_stages(result):
         growth = (last['postprocess_ms'] - first['postprocess_ms']) / \
             first['single_shot_optimized_ms']
         lines.append('')
+        worst = max(rows, key=lambda r: r['postprocess_ms'])
         lines.append(f'per-pedestrian stage (decode, NMS, association, records; optimized): '
                      f'{first["postprocess_ms"]:.2f} ms at {first["peds"]} peds, '
                      f'{last["postprocess_ms"]:.2f} ms at {last["peds"]}: '
-                     f'{100 * growth:+.2f}% of the optimized single shot at {first["peds"]}')
+                     f'{100 * growth:+.2f}% of the optimized single shot at {first["peds"]}; '
+                     f'largest {worst["postprocess_ms"]:.2f} ms at {worst["peds"]}')
     flops = result.get('flops')
     if flops:
         lines.append('')

@@ -50,6 +50,8 @@ def test_bench_measures_every_variant(tmp_path):
     first, last = result['results'][0], result['results'][-1]
     growth = (last['postprocess_ms'] - first['postprocess_ms']) / first['single_shot_optimized_ms']
     assert f'{100 * growth:+.2f}% of the optimized single shot at 0' in stages
+    worst = max(result['results'], key=lambda r: r['postprocess_ms'])
+    assert f'largest {worst["postprocess_ms"]:.2f} ms at {worst["peds"]}' in stages
     assert result['flops'] == count_flops(MultitaskNet(tiny_config()))
 
 
