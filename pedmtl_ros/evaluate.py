@@ -208,8 +208,9 @@ def format_result(result):
                      f'{m["auc"]:>7.3f}{m["balanced_accuracy"]:>9.3f}{m["recall_cross"]:>7.3f}'
                      f'{m["recall_not_cross"]:>7.3f}{m["trivial_accuracy"]:>18.3f}'
                      f'{m["trivial_f1"]:>7.3f}')
-    lines.append('detection AP@0.5: ' + ', '.join(f'{k} {v:.3f}'
-                                                  for k, v in result['map50'].items()))
+    if result.get('map50'):  # the sequential baseline detects nothing of its own
+        lines.append('detection AP@0.5: ' + ', '.join(f'{k} {v:.3f}'
+                                                      for k, v in result['map50'].items()))
     if result.get('pedestrian_ap50_by_height'):
         lines.append('pedestrian AP@0.5 by box height: ' + ', '.join(
             f'{name} {m["ap50"]:.3f} ({m["boxes"]} boxes)'
