@@ -128,11 +128,11 @@ def compressed_to_rgb(msg, max_side=8192):
         raise MessageError(f'payload of {len(data)} bytes (format {msg.format!r}) is neither '
                            'PNG nor JPEG')
     _check_size(size[0], size[1], max_side)
-    # decoded straight to RGB: no BGR image and colour conversion on the way
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
+    # not IMREAD_COLOR_RGB: it is OpenCV >= 4.10, and Ubuntu 24.04's python3-opencv is 4.6
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise MessageError(f'corrupt {msg.format or "compressed"} payload ({len(data)} bytes)')
-    return image
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def rgb_to_image(rgb, header):
