@@ -169,7 +169,8 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
         frame_index[0] += 1
         return frames[frame_index[0] % len(frames)]
 
-    # per-stage times of the single-shot engines, from each timed frame's FrameResult
+    # per-stage times of the single-shot engines, from each timed frame's FrameResult: of
+    # the current count in per_count, of every count in stages (merged after each count)
     stages = {name: {} for name in ('single_shot', 'single_shot_serial',
                                     'single_shot_optimized')}
     recording = [False]
@@ -182,7 +183,6 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
                                    f'not {count}')
             if recording[0]:
                 for stage, (begin, end) in result.timings.items():
-                    stages[name].setdefault(stage, []).append((end - begin) * 1e3)
                     per_count[name].setdefault(stage, []).append((end - begin) * 1e3)
             return result
         return run
@@ -240,6 +240,9 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             row[f'{name}_ms'] = float(np.median(values))
             row[f'{name}_p95_ms'] = float(np.percentile(values, 95))
         row['postprocess_ms'] = float(np.median(per_count['single_shot_optimized']['associate']))
+        for name, found in per_count.items():
+            for stage, values in found.items():
+                stages[name].setdefault(stage, []).extend(values)
         results.append(row)
         log(f'{count:3d} peds: detector {row["detector_ms"]:.1f} ms (optimized '
             f'{row["detector_optimized_ms"]:.1f}), single shot '
