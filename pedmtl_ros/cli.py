@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 import sys
 
+from pedmtl_ros.config import PRESETS
 from pedmtl_ros.errors import InputError, PedmtlError
 
 
@@ -113,8 +114,10 @@ def cmd_arch(args):
           f'{floats:,} floats in Darknet weights; grid {detector.grid[0]}x{detector.grid[1]}, '
           f'A={detector.num_anchors}, C={detector.num_classes}')
     if head is not None:
+        pooled = (f', pooled {head.pool}x{head.pool} to {detector.grid[0] // head.pool}x'
+                  f'{detector.grid[1] // head.pool}' if head.pool > 1 else '')
         print(f'intention head: {len(head.cells)}-layer ConvLSTM on conv {args.layer} '
-              f'({detector.tap_channels}x{detector.grid[0]}x{detector.grid[1]}), '
+              f'({detector.tap_channels}x{detector.grid[0]}x{detector.grid[1]}{pooled}), '
               f'{sum(p.numel() for p in head.parameters()):,} parameters, output '
               f'{head.num_anchors}x{head.num_intents}x{detector.grid[0]}x{detector.grid[1]}')
     return 0
@@ -249,7 +252,7 @@ def cmd_train(args):
                          steps_per_epoch=args.steps_per_epoch, val_samples=args.val_samples,
                          schedule=args.schedule, device=args.device,
                          lstm_hidden=_widths(args.lstm_hidden), lstm_kernel=args.lstm_kernel,
-                         cache_dir=args.cache or '')
+                         intent_pool=args.intent_pool, cache_dir=args.cache or '')
     result = train(args.root, args.out, config, init=args.init, resume=args.resume)
     print(f'best validation loss {result["best_val_loss"]:.4f} after {result["epochs_run"]} '
           f'epochs: {result["best"]}')
@@ -422,7 +425,7 @@ def build_parser():
 
     anchors = verbs.add_parser('anchors', help='fit anchor priors to a dataset (k-means, IoU)')
     anchors.add_argument('root', help='a PIE-layout dataset')
-    anchors.add_argument('--config', default='edge', choices=('paper', 'edge'),
+    anchors.add_argument('--config', default='edge', choices=tuple(PRESETS),
                          help='whose grid and anchors to compare with (edge)')
     anchors.add_argument('--k', type=int, default=5, help='anchors (5)')
     anchors.add_argument('--split', default='train', choices=('train', 'val', 'test'))
@@ -454,7 +457,7 @@ def build_parser():
     train = verbs.add_parser('train', help='train the detector, the ConvLSTM head, or both')
     train.add_argument('root', help='a PIE-layout dataset (real PIE or mini-PIE)')
     train.add_argument('--mode', required=True, choices=('detector', 'auxiliary', 'multitask'))
-    train.add_argument('--config', default='edge', choices=('paper', 'edge'))
+    train.add_argument('--config', default='edge', choices=tuple(PRESETS))
     train.add_argument('--out', default='runs/latest', help='the run directory')
     train.add_argument('--init', help='start from this checkpoint (auxiliary: the detector)')
     train.add_argument('--resume', help='continue a run from its last.safetensors')
@@ -471,6 +474,8 @@ def build_parser():
                        help='learning rate: constant, or cosine decay to 0 (constant)')
     train.add_argument('--lstm-hidden', help='a fresh ConvLSTM head of these widths, e.g. 32,32')
     train.add_argument('--lstm-kernel', type=int, help='a fresh ConvLSTM head of this kernel')
+    train.add_argument('--intent-pool', type=int,
+                       help='a fresh ConvLSTM head on the tapped map pooled by this factor')
     train.add_argument('--device', default='cpu')
     train.add_argument('--cache', help='frame cache directory (~/.cache/pedmtl_ros)')
     train.set_defaults(func=cmd_train)
@@ -507,7 +512,7 @@ def build_parser():
     soak.set_defaults(func=cmd_soak)
 
     bench = verbs.add_parser('bench', help='latency of single shot against sequential')
-    bench.add_argument('--config', default='edge', choices=('paper', 'edge'))
+    bench.add_argument('--config', default='edge', choices=tuple(PRESETS))
     bench.add_argument('--checkpoint', help='time this checkpoint instead of --config')
     bench.add_argument('--peds', default='0,1,2,4,8,16,32', help='pedestrian counts')
     bench.add_argument('--device', default='cpu')

@@ -14,7 +14,8 @@ import sys
 from pedmtl_ros.errors import ConfigError
 
 PACKAGE = 'pedmtl_ros'
-PRESETS = {'paper': 'pedmtl-yolov2.cfg', 'edge': 'pedmtl-yolov2-edge.cfg'}
+PRESETS = {'paper': 'pedmtl-yolov2.cfg', 'edge': 'pedmtl-yolov2-edge.cfg',
+           'edge16': 'pedmtl-yolov2-edge16.cfg'}
 PIE_CLASSES = ('pedestrian', 'crosswalk', 'vehicle', 'traffic_light')
 INTENT_NOT_CROSSING = 0
 INTENT_CROSSING = 1
@@ -88,6 +89,9 @@ class ModelConfig:
     :param lstm_hidden: hidden channels of each ConvLSTM layer (paper: three layers)
     :param lstm_kernel: the ConvLSTM kernel size (odd)
     :param num_intents: ``N_I`` (2: not crossing, crossing)
+    :param intent_pool: the ConvLSTM runs on the tapped map average-pooled by this factor and
+        its logits are repeated back over the detector grid (1: the paper; 2 keeps a stride-16
+        grid's recurrence at the stride-32 cost)
     :param name: a label for the preset or experiment
     """
 
@@ -98,6 +102,7 @@ class ModelConfig:
     lstm_hidden: tuple = (64, 64, 64)
     lstm_kernel: int = 3
     num_intents: int = 2
+    intent_pool: int = 1
     name: str = 'custom'
 
     def __post_init__(self):
@@ -114,6 +119,8 @@ class ModelConfig:
             raise ValueError('seq_len and tap_layer must be >= 1 and num_intents must be 2')
         if not self.lstm_hidden or min(self.lstm_hidden) < 1 or self.lstm_kernel % 2 == 0:
             raise ValueError('lstm_hidden must be positive and lstm_kernel odd')
+        if self.intent_pool < 1:
+            raise ValueError(f'intent_pool must be >= 1, got {self.intent_pool}')
 
     @property
     def pedestrian_class(self):
@@ -155,7 +162,8 @@ def preset(name, **overrides):
     """
     Build a shipped configuration.
 
-    :param name: ``paper`` (640x360 YOLOv2, Darknet-19 widths) or ``edge`` (scaled widths)
+    :param name: ``paper`` (640x360 YOLOv2, Darknet-19 widths), ``edge`` (scaled widths) or
+        ``edge16`` (edge with a stride-16 head, an experiment)
     :param overrides: :class:`ModelConfig` fields to change, e.g. ``tap_layer=17``
     :returns: a :class:`ModelConfig`
     :raises ValueError: for an unknown preset name
@@ -164,7 +172,8 @@ def preset(name, **overrides):
         raise ValueError(f'unknown preset {name!r}; choose from {sorted(PRESETS)}')
     text = (config_dir() / PRESETS[name]).read_text(encoding='utf-8')
     hidden = (64, 64, 64) if name == 'paper' else (32, 32, 32)
+    # edge16's stride-16 grid: the recurrence on the stride-32 map keeps the edge head's cost
     values = {'cfg_text': text, 'class_names': PIE_CLASSES, 'lstm_hidden': hidden,
-              'name': name}
+              'intent_pool': 2 if name == 'edge16' else 1, 'name': name}
     values.update(overrides)
     return ModelConfig(**values)

@@ -169,7 +169,8 @@ class StreamingEngine:
         self.pedestrian_class = model.config.pedestrian_class
         shape = (self.detector.tap_channels,) + tuple(self.detector.grid)
         self.ring = FeatureRing(model.config.seq_len, shape, self.device)
-        gate_shape = (model.intent.cells[0].input_conv.out_channels,) + tuple(self.detector.grid)
+        gate_shape = (model.intent.cells[0].input_conv.out_channels,) + tuple(
+            size // model.intent.pool for size in self.detector.grid)
         self.gates = FeatureRing(model.config.seq_len, gate_shape, self.device) \
             if optimize else None
         # each head thread gets half the intra-op threads (OpenMP keeps the count per

@@ -63,6 +63,8 @@ class TrainConfig:
     :param lstm_hidden: ConvLSTM widths of a fresh head (``None``: the init checkpoint's or
         the preset's)
     :param lstm_kernel: ConvLSTM kernel of a fresh head (``None``: as ``lstm_hidden``)
+    :param intent_pool: the tapped-map pooling of a fresh head (``None``: as
+        ``lstm_hidden``)
     :param device: ``cpu`` or ``cuda``
     :param cache_dir: where decoded frames are cached
     """
@@ -83,6 +85,7 @@ class TrainConfig:
     schedule: str = 'constant'
     lstm_hidden: tuple = None
     lstm_kernel: int = None
+    intent_pool: int = None
     device: str = 'cpu'
     cache_dir: str = ''
 
@@ -191,7 +194,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     start_epoch, rows, best = 0, [], math.inf
-    head = {key: getattr(config, key) for key in ('tap_layer', 'lstm_hidden', 'lstm_kernel')
+    head = {key: getattr(config, key)
+            for key in ('tap_layer', 'lstm_hidden', 'lstm_kernel', 'intent_pool')
             if getattr(config, key) is not None}
     if resume:
         loaded = load_checkpoint(resume)

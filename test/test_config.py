@@ -22,10 +22,18 @@ def test_model_config_is_frozen():
 @pytest.mark.parametrize('change,message', [
     ({'class_names': ('car',)}, 'pedestrian'), ({'seq_len': 0}, 'seq_len'),
     ({'lstm_kernel': 2}, 'odd'), ({'lstm_hidden': ()}, 'lstm_hidden'),
+    ({'intent_pool': 0}, 'intent_pool'),
 ])
 def test_model_config_rejects_bad_values(change, message):
     with pytest.raises(ValueError, match=message):
         tiny_config(**change)
+
+
+def test_model_config_from_json_without_intent_pool_means_no_pooling():
+    # checkpoints written before the field existed
+    text = tiny_config(intent_pool=2).to_json().replace('"intent_pool": 2, ', '')
+    assert 'intent_pool' not in text
+    assert ModelConfig.from_json(text).intent_pool == 1
 
 
 def test_model_config_from_json_rejects_unknown_keys():
@@ -39,6 +47,9 @@ def test_preset_paper_and_edge():
     assert paper.class_names == ('pedestrian', 'crosswalk', 'vehicle', 'traffic_light')
     assert (paper.tap_layer, paper.seq_len, len(paper.lstm_hidden)) == (18, 15, 3)
     assert edge.tap_layer == 17 and edge.name == 'edge'
+    assert paper.intent_pool == edge.intent_pool == 1
+    edge16 = preset('edge16')
+    assert edge16.intent_pool == 2 and 'width=640' in edge16.cfg_text
     with pytest.raises(ValueError, match='unknown preset'):
         preset('huge')
 

@@ -28,6 +28,26 @@ def test_convlstm_head_depends_on_frame_order():
     assert not torch.allclose(head(seq), head(seq.flip(1)))
 
 
+def test_convlstm_head_pool_runs_on_pooled_map_and_repeats_logits():
+    torch.manual_seed(3)
+    pooled = ConvLSTMHead(6, hidden=(4, 3), kernel=3, pool=2).eval()
+    plain = ConvLSTMHead(6, hidden=(4, 3), kernel=3).eval()
+    plain.load_state_dict(pooled.state_dict())
+    seq = torch.randn(2, 3, 6, 4, 6)
+    out = pooled(seq)
+    assert out.shape == (2, 5, 2, 4, 6)
+    coarse = plain(torch.nn.functional.avg_pool2d(seq.flatten(0, 1), 2).view(2, 3, 6, 2, 3))
+    # every fine cell (i, j) carries the logits of coarse cell (i // 2, j // 2)
+    want = coarse.repeat_interleave(2, 3).repeat_interleave(2, 4)
+    torch.testing.assert_close(out, want)
+    assert pooled.input_gates(seq[:, 0]).shape == (2, 16, 2, 3)
+
+
+def test_convlstm_head_rejects_pool_below_one():
+    with pytest.raises(ValueError, match='pool'):
+        ConvLSTMHead(6, hidden=(4,), pool=0)
+
+
 def test_convlstm_cell_matches_lstm_equations():
     torch.manual_seed(1)
     cell = ConvLSTMCell(2, 3, 1)

@@ -3,9 +3,11 @@
 import math
 import threading
 
+from conftest import randomize_bn, tiny_config
 import numpy as np
 from pedmtl_ros.config import INTENT_UNKNOWN
 from pedmtl_ros.engine import FeatureRing, StreamingEngine
+from pedmtl_ros.model.multitask import MultitaskNet
 import pytest
 import torch
 
@@ -131,7 +133,13 @@ def test_engine_rejects_bad_image_and_device(tiny_model):
         StreamingEngine(tiny_model, device='tpu')
 
 
-def test_engine_optimized_path_equals_reference(tiny_model):
+@pytest.mark.parametrize('intent_pool', [1, 2])
+def test_engine_optimized_path_equals_reference(tiny_model, intent_pool):
+    if intent_pool != 1:
+        torch.manual_seed(0)
+        tiny_model = MultitaskNet(tiny_config(intent_pool=intent_pool))
+        randomize_bn(tiny_model)
+        tiny_model.eval()
     frames = _frames(9)
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000}
     with StreamingEngine(tiny_model, **kwargs) as ref, \

@@ -1,7 +1,10 @@
 """The multitask network and constant-time association."""
 
 from conftest import tiny_config
+from pedmtl_ros.config import preset
+from pedmtl_ros.errors import ConfigError
 from pedmtl_ros.model.multitask import associate, intention_probs, MultitaskNet
+import pytest
 import torch
 
 
@@ -42,3 +45,20 @@ def test_intention_probs_is_softmax_crossing_column():
 def test_multitask_tap_layer_sets_head_channels():
     model = MultitaskNet(tiny_config(tap_layer=5))
     assert model.intent.cells[0].input_conv.in_channels == model.detector.tap_channels == 32
+
+
+def test_multitask_intent_pool_keeps_the_detector_grid():
+    model = MultitaskNet(tiny_config(intent_pool=2)).eval()
+    raw, intent = model(torch.rand(1, 4, 3, *model.detector.input_size))
+    assert intent.shape[-2:] == raw.shape[-2:] == model.detector.grid
+
+
+def test_multitask_rejects_intent_pool_that_does_not_divide_the_grid():
+    with pytest.raises(ConfigError, match='does not divide'):
+        MultitaskNet(tiny_config(intent_pool=3))
+
+
+def test_multitask_edge16_preset_has_a_stride_16_grid():
+    model = MultitaskNet(preset('edge16'))
+    assert model.detector.grid == (22, 40)
+    assert model.detector.tap_channels == 160

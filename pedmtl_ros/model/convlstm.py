@@ -4,10 +4,15 @@ The auxiliary network: a stacked ConvLSTM over the last T tapped feature maps.
 Each cell computes ``gates = W_x * x + W_h * h`` with the input and hidden convolutions kept
 apart, so the first layer's input projection ``W_x * x`` of a frame can be computed once and
 reused while the frame stays in the window.
+
+With ``pool > 1`` the head runs on the tapped map average-pooled ``pool x pool`` and repeats
+each logit back over the ``pool x pool`` cells it covers, so a fine detection grid (stride 16)
+can keep the recurrence at the coarse cost (stride 32).
 """
 
 import torch
 from torch import nn
+from torch.nn import functional
 
 
 class ConvLSTMCell(nn.Module):
@@ -54,7 +59,7 @@ class ConvLSTMHead(nn.Module):
     """Three stacked ConvLSTM layers and a 1x1 conv to per-anchor intention logits."""
 
     def __init__(self, in_channels, hidden=(64, 64, 64), kernel=3, num_anchors=5,
-                 num_intents=2):
+                 num_intents=2, pool=1):
         """
         Create the layers.
 
@@ -63,11 +68,15 @@ class ConvLSTMHead(nn.Module):
         :param kernel: odd kernel size
         :param num_anchors: ``A`` of the detector
         :param num_intents: ``N_I`` (2: not crossing, crossing)
-        :raises ValueError: for an empty ``hidden``
+        :param pool: the average-pooling factor of the tapped map (1: none, the paper)
+        :raises ValueError: for an empty ``hidden`` or a ``pool`` below 1
         """
         super().__init__()
         if not hidden:
             raise ValueError('ConvLSTMHead needs at least one layer')
+        if pool < 1:
+            raise ValueError(f'ConvLSTMHead pool must be >= 1, got {pool}')
+        self.pool = int(pool)
         channels = (in_channels,) + tuple(hidden)
         self.cells = nn.ModuleList(ConvLSTMCell(channels[i], channels[i + 1], kernel)
                                    for i in range(len(hidden)))
@@ -79,16 +88,18 @@ class ConvLSTMHead(nn.Module):
         """
         Project tapped maps through the first layer's input convolution.
 
-        :param features: ``[N, C_tap, H, W]``
-        :returns: ``[N, 4 * hidden[0], H, W]``
+        :param features: ``[N, C_tap, H, W]``, ``H`` and ``W`` divisible by ``pool``
+        :returns: ``[N, 4 * hidden[0], H / pool, W / pool]``
         """
+        if self.pool > 1:
+            features = functional.avg_pool2d(features, self.pool)
         return self.cells[0].input_conv(features)
 
     def forward_gates(self, gates):
         """
         Run the recurrence from first-layer input projections.
 
-        :param gates: ``[N, T, 4 * hidden[0], H, W]``, oldest frame first
+        :param gates: ``[N, T, 4 * hidden[0], H / pool, W / pool]``, oldest frame first
         :returns: intention logits ``[N, A, N_I, H, W]`` for the last frame
         """
         states = [None] * len(self.cells)
@@ -99,7 +110,10 @@ class ConvLSTMHead(nn.Module):
                 cell = self.cells[index]
                 states[index] = cell.step(cell.input_conv(x), states[index])
                 x = states[index][0]
-        logits = self.out(x)  # [N, A * N_I, H, W]
+        logits = self.out(x)  # [N, A * N_I, H / pool, W / pool]
+        if self.pool > 1:
+            # [N, A * N_I, H / pool, W / pool] -> [N, A * N_I, H, W], each logit over its cells
+            logits = logits.repeat_interleave(self.pool, 2).repeat_interleave(self.pool, 3)
         n, _, h, w = logits.shape
         return logits.view(n, self.num_anchors, self.num_intents, h, w)
 
@@ -107,9 +121,10 @@ class ConvLSTMHead(nn.Module):
         """
         Run the head on a window of tapped maps.
 
-        :param sequence: ``[N, T, C_tap, H, W]``, oldest frame first
+        :param sequence: ``[N, T, C_tap, H, W]``, oldest frame first, ``H`` and ``W``
+            divisible by ``pool``
         :returns: intention logits ``[N, A, N_I, H, W]`` for the last frame
         """
         n, t = sequence.shape[:2]
-        gates = self.input_gates(sequence.flatten(0, 1))  # [N*T, 4*hid, H, W]
+        gates = self.input_gates(sequence.flatten(0, 1))  # [N*T, 4*hid, H/pool, W/pool]
         return self.forward_gates(gates.view(n, t, *gates.shape[1:]))

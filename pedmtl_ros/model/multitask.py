@@ -23,8 +23,9 @@ class MultitaskNet(nn.Module):
         Build both networks from a model config.
 
         :param config: a :class:`~pedmtl_ros.config.ModelConfig`
-        :raises ~pedmtl_ros.errors.ConfigError: when the cfg is invalid or its class count
-            differs from ``config.class_names``
+        :raises ~pedmtl_ros.errors.ConfigError: when the cfg is invalid, its class count
+            differs from ``config.class_names``, or ``config.intent_pool`` does not divide
+            the grid
         """
         super().__init__()
         self.config = config
@@ -32,9 +33,13 @@ class MultitaskNet(nn.Module):
         if self.detector.num_classes != len(config.class_names):
             raise ConfigError(f'{config.name} cfg', f'{self.detector.num_classes} classes in '
                                                     f'the cfg, {len(config.class_names)} names')
+        if any(size % config.intent_pool for size in self.detector.grid):
+            grid = 'x'.join(str(size) for size in self.detector.grid)
+            raise ConfigError(f'{config.name} cfg', f'intent_pool {config.intent_pool} does '
+                                                    f'not divide the {grid} grid')
         self.intent = ConvLSTMHead(self.detector.tap_channels, config.lstm_hidden,
                                    config.lstm_kernel, self.detector.num_anchors,
-                                   config.num_intents)
+                                   config.num_intents, config.intent_pool)
 
     def freeze_detector(self):
         """Freeze the primary network for auxiliary training (batch-norm statistics too)."""
