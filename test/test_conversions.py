@@ -1,5 +1,7 @@
 """Image and intent-table conversions (pure functions on message objects)."""
 
+from types import SimpleNamespace
+
 import cv2
 import numpy as np
 from pedmtl_ros.errors import MessageError
@@ -32,6 +34,23 @@ def test_image_to_rgb_colour_encodings_honour_step(encoding, pad):
     pixels = {'rgb8': rgb, 'bgr8': rgb[..., ::-1], 'rgba8': np.concatenate([rgb, alpha], 2),
               'bgra8': np.concatenate([rgb[..., ::-1], alpha], 2)}[encoding]
     np.testing.assert_array_equal(image_to_rgb(_image(pixels, encoding, pad)), rgb)
+
+
+@pytest.mark.parametrize('encoding', ['rgb8', 'bgr8'])
+def test_image_to_rgb_result_does_not_alias_the_message(encoding):
+    rgb = _rgb()
+    msg = _image(rgb if encoding == 'rgb8' else rgb[..., ::-1], encoding)
+    out = image_to_rgb(msg)
+    msg.data[0] = (int(msg.data[0]) + 1) % 256  # rclpy's data is read in place
+    np.testing.assert_array_equal(out, rgb)
+
+
+def test_image_to_rgb_accepts_data_without_a_buffer():
+    msg = _image(_rgb(), 'rgb8')
+    # a message-like object whose data is a plain list, as some bridges hand over
+    plain = SimpleNamespace(height=msg.height, width=msg.width, encoding='rgb8',
+                            step=msg.step, data=list(msg.data))
+    np.testing.assert_array_equal(image_to_rgb(plain), _rgb())
 
 
 def test_image_to_rgb_mono8():

@@ -78,8 +78,11 @@ def image_to_rgb(msg, max_side=8192):
     data = msg.data
     if len(data) != step * height:
         raise MessageError(f'data has {len(data)} bytes, step x height = {step * height}')
-    buffer = np.frombuffer(bytes(data) if not isinstance(data, (bytes, bytearray, memoryview))
-                           else data, dtype=np.uint8)
+    try:
+        view = memoryview(data)  # rclpy's array.array('B'): read in place, no copy
+    except TypeError:  # a list of ints
+        view = bytes(data)
+    buffer = np.frombuffer(view, dtype=np.uint8)
     pixels = buffer.reshape(height, step)[:, :width * channels].reshape(height, width, channels)
     if code is None:
         return pixels.copy()
