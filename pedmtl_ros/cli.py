@@ -140,8 +140,10 @@ def cmd_anchors(args):
     """
     Run ``pedmtl anchors``: fit anchor priors to a split's boxes.
 
-    Also prints, per class, the median box height and the mean best IoU with the fitted
-    anchors and with the anchors of the ``--config`` cfg.
+    Also prints, per class, the median box height, the mean best IoU with the fitted anchors
+    and with the anchors of the ``--config`` cfg, and the share of visible boxes that have
+    their cell and anchor in common with another visible box of the frame on that cfg's
+    grid (the loss trains one box per cell and anchor).
 
     :param args: parsed arguments
     :returns: the exit code
@@ -151,23 +153,31 @@ def cmd_anchors(args):
     from pedmtl_ros.data import pie
     from pedmtl_ros.data.frames import split_videos, video_targets
     from pedmtl_ros.model.anchors import format_anchors, kmeans_anchors, shape_iou
+    from pedmtl_ros.model.box_coding import shared_slots
     from pedmtl_ros.model.yolov2 import YOLOv2
+    import torch
     dataset = pie.PieDataset(args.root)
     detector = YOLOv2(preset(args.config).cfg_text)
     grid_h, grid_w = detector.grid
-    boxes, labels, heights = [], [], []
+    boxes, labels, heights, shared = [], [], [], []
     for sv in split_videos(dataset, args.split):
         targets = video_targets(dataset, *sv)
         for frame in targets.boxes:
             boxes.append(targets.boxes[frame])
             labels.append(targets.labels[frame])
             heights.append(targets.heights[frame] * 360.0 / targets.height)
+            # fully occluded pedestrians are no detection targets: they hold no slot
+            visible = ~targets.hidden[frame]
+            mark = np.zeros(len(visible), bool)
+            mark[visible] = shared_slots(torch.from_numpy(targets.boxes[frame][visible]),
+                                         detector.grid, detector.anchors).numpy()
+            shared.append(np.where(visible, mark.astype(float), np.nan))
     if not boxes:
         raise InputError(args.root, f'no {args.split} boxes to fit anchors to')
-    boxes, labels, heights = map(np.concatenate, (boxes, labels, heights))
+    boxes, labels, heights, shared = map(np.concatenate, (boxes, labels, heights, shared))
     shapes = (boxes[:, 2:] - boxes[:, :2]) * np.array([grid_w, grid_h])
     keep = (shapes > 0).all(axis=1)
-    shapes, labels, heights = shapes[keep], labels[keep], heights[keep]
+    shapes, labels, heights, shared = shapes[keep], labels[keep], heights[keep], shared[keep]
     anchors, mean_iou = kmeans_anchors(shapes, args.k, seed=args.seed)
     current = shape_iou(shapes, detector.anchors).max(axis=1).mean()
     print(f'{len(shapes)} {args.split} boxes, grid {grid_h}x{grid_w}; mean best IoU '
@@ -175,11 +185,14 @@ def cmd_anchors(args):
     for c, name in enumerate(PIE_CLASSES):
         mine = labels == c
         if mine.any():
+            seen = shared[mine & ~np.isnan(shared)]
+            slots = (f'{seen.mean():.1%} of {len(seen)} visible share their cell and anchor on '
+                     f'its {grid_h}x{grid_w} grid' if len(seen) else 'none visible')
             print(f'  {name}: {int(mine.sum())} boxes, median height '
                   f'{np.median(heights[mine]):.1f} px at 360 rows, mean best IoU '
                   f'{shape_iou(shapes[mine], anchors).max(axis=1).mean():.3f} fitted / '
                   f'{shape_iou(shapes[mine], detector.anchors).max(axis=1).mean():.3f} '
-                  f'{args.config}')
+                  f'{args.config}; {slots}')
     print(format_anchors(anchors))
     return 0
 

@@ -2,7 +2,8 @@
 
 import math
 
-from pedmtl_ros.model.box_coding import box_iou, decode_region, encode_targets, split_region
+from pedmtl_ros.model.box_coding import (box_iou, decode_region, encode_targets, shared_slots,
+                                         split_region)
 import torch
 
 ANCHORS = ((1.0, 2.0), (3.0, 1.5))
@@ -54,3 +55,16 @@ def test_box_iou_known_values():
     a = torch.tensor([[0.0, 0.0, 2.0, 2.0]])
     b = torch.tensor([[1.0, 1.0, 3.0, 3.0], [0.0, 0.0, 2.0, 2.0], [5.0, 5.0, 6.0, 6.0]])
     torch.testing.assert_close(box_iou(a, b), torch.tensor([[1 / 7, 1.0, 0.0]]))
+
+
+def test_shared_slots_marks_boxes_with_the_same_cell_and_anchor():
+    anchors = [(0.4, 0.8), (2.0, 0.5)]
+    # a 2x4 grid: cells are 0.25 wide and 0.5 tall
+    boxes = torch.tensor([
+        [0.02, 0.05, 0.10, 0.40],  # cell (0, 0), tall: anchor 0
+        [0.12, 0.10, 0.22, 0.45],  # cell (0, 0), tall: anchor 0 -> shares with the first
+        [0.00, 0.20, 0.45, 0.40],  # cell (0, 0), wide: anchor 1 -> its own slot
+        [0.52, 0.55, 0.60, 0.90],  # cell (1, 2), tall: alone
+    ])
+    assert shared_slots(boxes, (2, 4), anchors).tolist() == [True, True, False, False]
+    assert shared_slots(torch.zeros(0, 4), (2, 4), anchors).shape == (0,)

@@ -148,5 +148,6 @@ def test_anchors_fits_the_train_split(capsys, tmp_path):
     assert len(pairs) == 6 and min(pairs) > 0
     areas = [pairs[i] * pairs[i + 1] for i in range(0, 6, 2)]
     assert areas == sorted(areas)
+    assert 'share their cell and anchor on its 11x20 grid' in out
     code, _, err = _run(capsys, 'anchors', tmp_path / 'mini', '--split', 'val')
     assert code == 2 and 'no val boxes' in err and len(err.strip().splitlines()) == 1

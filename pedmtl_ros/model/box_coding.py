@@ -98,3 +98,24 @@ def encode_targets(boxes, grid, anchors):
     txy = torch.stack([cx - col, cy - row], dim=1).clamp(0, 1)
     twh = torch.stack([torch.log(bw / anchor[best, 0]), torch.log(bh / anchor[best, 1])], dim=1)
     return {'row': row.long(), 'col': col.long(), 'anchor': best, 'txy': txy, 'twh': twh}
+
+
+def shared_slots(boxes, grid, anchors):
+    """
+    Mark the boxes whose responsible cell and anchor another box of the frame also has.
+
+    The region loss has one target per (cell, anchor), so of boxes that share one only one
+    is trained as a positive: a property of the grid and the anchors, before any training.
+
+    :param boxes: ``[M, 4]`` xyxy of one frame, normalised to [0, 1] by the image size
+    :param grid: ``(H, W)``
+    :param anchors: ``A`` pairs ``(w, h)`` in grid cells
+    :returns: ``[M]`` bool
+    """
+    if boxes.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.bool)
+    coded = encode_targets(boxes, grid, anchors)
+    h, w = grid
+    slot = (coded['anchor'] * h + coded['row']) * w + coded['col']  # [M]
+    _, inverse, counts = torch.unique(slot, return_inverse=True, return_counts=True)
+    return counts[inverse] > 1
