@@ -140,7 +140,8 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     :returns: the JSON-ready result (median and p95 in ms per variant and count). Each
         single-shot engine sees ``peds`` pedestrians a frame (:func:`scene_region`); a
         row's ``postprocess_ms`` is the optimized engine's median for decode, NMS,
-        association and records, the only stage that depends on the count
+        association and records, the only stage that depends on the count; its
+        ``rounds_ms`` holds every timed round of each variant (and of ``postprocess``)
     """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -239,7 +240,12 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
         for name, values in times.items():
             row[f'{name}_ms'] = float(np.median(values))
             row[f'{name}_p95_ms'] = float(np.percentile(values, 95))
-        row['postprocess_ms'] = float(np.median(per_count['single_shot_optimized']['associate']))
+        post = per_count['single_shot_optimized']['associate']
+        row['postprocess_ms'] = float(np.median(post))
+        # every timed round, in order, so that an outlying median can be traced to its rounds
+        row['rounds_ms'] = {name: [round(v, 3) for v in values]
+                            for name, values in times.items()}
+        row['rounds_ms']['postprocess'] = [round(v, 3) for v in post]
         for name, found in per_count.items():
             for stage, values in found.items():
                 stages[name].setdefault(stage, []).extend(values)

@@ -3,6 +3,7 @@
 import json
 
 from conftest import tiny_config
+import numpy as np
 from pedmtl_ros.bench import (count_flops, format_stages, format_table, run_bench, scene_region,
                               write_plot)
 from pedmtl_ros.checkpoint import save_checkpoint
@@ -28,6 +29,9 @@ def test_bench_measures_every_variant(tmp_path):
                      'single_shot_optimized', 'sequential'):
             assert row[f'{name}_ms'] > 0 and row[f'{name}_p95_ms'] >= row[f'{name}_ms']
         assert 0 < row['postprocess_ms'] < row['single_shot_optimized_ms']
+        rounds = row['rounds_ms']
+        assert all(len(v) == 2 for v in rounds.values()) and 'postprocess' in rounds
+        assert abs(np.median(rounds['single_shot']) - row['single_shot_ms']) < 1e-2
     assert set(result) >= {'config', 'device', 'threads', 'results', 'param_mb', 'peak_rss_mb'}
     from pedmtl_ros.model.sequential import SequentialIntent
     detector = MultitaskNet(tiny_config()).detector
