@@ -18,7 +18,7 @@ import torch
 
 FORMAT = 'pedmtl_ros-checkpoint'
 VERSION = '1'
-DEMO_WEIGHTS = Path(__file__).resolve().parent / 'weights' / 'pedmtl-edge-demo.safetensors'
+DEMO_WEIGHTS = Path(__file__).resolve().parent / 'weights' / 'pedmtl-edge16-demo.safetensors'
 
 
 def default_checkpoint():

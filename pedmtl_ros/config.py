@@ -90,8 +90,8 @@ class ModelConfig:
     :param lstm_kernel: the ConvLSTM kernel size (odd)
     :param num_intents: ``N_I`` (2: not crossing, crossing)
     :param intent_pool: the ConvLSTM runs on the tapped map average-pooled by this factor and
-        its logits are repeated back over the detector grid (1: the paper; 2 keeps a stride-16
-        grid's recurrence at the stride-32 cost)
+        its logits are repeated back over the detector grid (1: the paper; 2 runs a stride-16
+        grid's recurrence at stride 32)
     :param name: a label for the preset or experiment
     """
 
@@ -163,7 +163,7 @@ def preset(name, **overrides):
     Build a shipped configuration.
 
     :param name: ``paper`` (640x360 YOLOv2, Darknet-19 widths), ``edge`` (scaled widths) or
-        ``edge16`` (edge with a stride-16 head, an experiment)
+        ``edge16`` (edge with a stride-16 head: the shipped demo weights)
     :param overrides: :class:`ModelConfig` fields to change, e.g. ``tap_layer=17``
     :returns: a :class:`ModelConfig`
     :raises ValueError: for an unknown preset name
@@ -171,9 +171,8 @@ def preset(name, **overrides):
     if name not in PRESETS:
         raise ValueError(f'unknown preset {name!r}; choose from {sorted(PRESETS)}')
     text = (config_dir() / PRESETS[name]).read_text(encoding='utf-8')
-    hidden = (64, 64, 64) if name == 'paper' else (32, 32, 32)
-    # edge16's stride-16 grid: the recurrence on the stride-32 map keeps the edge head's cost
+    hidden = {'paper': (64, 64, 64), 'edge': (32, 32, 32), 'edge16': (16, 16, 16)}[name]
     values = {'cfg_text': text, 'class_names': PIE_CLASSES, 'lstm_hidden': hidden,
-              'intent_pool': 2 if name == 'edge16' else 1, 'name': name}
+              'name': name}
     values.update(overrides)
     return ModelConfig(**values)

@@ -117,11 +117,11 @@ def test_arch_prints_paper_tap(capsys):
     assert 'grid 11x20, A=5, C=4' in out
 
 
-def test_arch_prints_edge16_stride_16_grid_and_pooled_head(capsys):
+def test_arch_prints_edge16_stride_16_grid(capsys):
     code, out, _ = _run(capsys, 'arch', '--config', 'edge16')
     assert code == 0
     assert 'grid 22x40, A=5, C=4' in out
-    assert 'pooled 2x2 to 11x20' in out and 'output 5x2x22x40' in out
+    assert '(160x22x40)' in out and 'output 5x2x22x40' in out and 'pooled' not in out
 
 
 def test_installed_console_script_runs(tmp_path):

@@ -47,9 +47,9 @@ def test_preset_paper_and_edge():
     assert paper.class_names == ('pedestrian', 'crosswalk', 'vehicle', 'traffic_light')
     assert (paper.tap_layer, paper.seq_len, len(paper.lstm_hidden)) == (18, 15, 3)
     assert edge.tap_layer == 17 and edge.name == 'edge'
-    assert paper.intent_pool == edge.intent_pool == 1
     edge16 = preset('edge16')
-    assert edge16.intent_pool == 2 and 'width=640' in edge16.cfg_text
+    assert paper.intent_pool == edge.intent_pool == edge16.intent_pool == 1
+    assert edge16.lstm_hidden == (16, 16, 16) and 'width=640' in edge16.cfg_text
     with pytest.raises(ValueError, match='unknown preset'):
         preset('huge')
 

@@ -95,9 +95,10 @@ def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path):
 def test_train_auxiliary_builds_requested_head(tiny_set, tmp_path):
     _, init, _ = tiny_set
     _, last, _ = _run(tiny_set, tmp_path, 'head', mode='auxiliary', epochs=1,
-                      lstm_hidden=[8, 4], lstm_kernel=1)
+                      lstm_hidden=[8, 4], lstm_kernel=1, intent_pool=2)
     assert last['model'].config.lstm_hidden == (8, 4)
     assert last['model'].config.lstm_kernel == 1
+    assert last['model'].config.intent_pool == last['model'].intent.pool == 2
     before = load_checkpoint(init)['model'].detector.state_dict()
     for key, value in last['model'].detector.state_dict().items():
         assert torch.equal(before[key], value), key
