@@ -354,7 +354,7 @@ def test_detector_node_keeps_checkpoint_replaced_while_running(run, checkpoint, 
 
 
 def test_detector_node_sigterm_during_inference_exits_zero(run):
-    # the shipped edge weights at 640x360 take tens of ms per frame: SIGTERM lands mid-frame
+    # the shipped weights at 640x360 take tens of ms per frame: SIGTERM lands mid-frame
     from pedmtl_ros.checkpoint import default_checkpoint
     process, harness, log = run(checkpoint=default_checkpoint(), processing_rate=30.0)
     big = [rgb_to_image(_image(i, (360, 640)), make_header(1000.0 + i / 30, 'camera'))
