@@ -31,6 +31,7 @@ from pedmtl_ros.tracking import IoUTracker
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
 import rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -190,7 +191,13 @@ class DetectorNode(Node):
         self.image_pub = self.create_publisher(Image, '/pedestrians/image_annotated', 1)
         self.marker_pub = self.create_publisher(MarkerArray, '/pedestrians/markers', 1)
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.create_timer(1.0, self.publish_diagnostics)
+        # Steady time, not the node's clock: diagnostics keep their 1 Hz while a bag's /clock
+        # is paused, and the timer keeps the executor from blocking for ever. rclpy's signal
+        # thread wakes the executor before it shuts the context down; an executor that wakes
+        # in between waits again, and with use_sim_time and a still /clock nothing else would
+        # wake it, so SIGINT/SIGTERM could leave the node running.
+        self.create_timer(1.0, self.publish_diagnostics,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._running = True
         self._worker = threading.Thread(target=self._work, name='pedmtl-worker', daemon=True)
         self._worker.start()
