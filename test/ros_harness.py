@@ -2,6 +2,7 @@
 
 import os
 from pathlib import Path
+import signal
 import subprocess
 import time
 
@@ -27,6 +28,7 @@ def ros_env(domain_id):
     env['AMENT_PREFIX_PATH'] = os.pathsep.join([str(INSTALL), str(REPO / '.venv')])
     env['ROS_DOMAIN_ID'] = str(domain_id)
     env['PYTHONUNBUFFERED'] = '1'
+    env['PYTHONFAULTHANDLER'] = '1'  # SIGABRT prints every thread's stack
     return env
 
 
@@ -44,6 +46,37 @@ def start_node(domain_id, params, log_path):
         argv += ['-p', f'{name}:={value}']
     log = open(log_path, 'w')
     return subprocess.Popen(argv, env=ros_env(domain_id), stdout=log, stderr=subprocess.STDOUT)
+
+
+def stop(process, signum=signal.SIGTERM, timeout=20):
+    """
+    Stop a process with a signal; on a hang, make it print its threads' stacks and kill it.
+
+    A process started with :func:`ros_env` has ``faulthandler`` on, so the SIGABRT sent after
+    ``timeout`` writes a traceback of every thread to its log, which tells where it hung.
+
+    :param process: the ``Popen``
+    :param signum: the polite signal
+    :param timeout: seconds to wait for an exit
+    :returns: the exit code, or ``None`` when it did not exit in time
+    """
+    if process.poll() is not None:
+        return process.returncode
+    process.send_signal(signum)
+    try:
+        return process.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        process.send_signal(signal.SIGABRT)
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+        return None
+
+
+def _seconds(stamp):
+    return stamp.sec + stamp.nanosec * 1e-9
 
 
 class Harness:
@@ -114,19 +147,25 @@ class Harness:
         Discovery matches the two ends of a topic one at a time: our reader can know the
         node's writer before the writer knows our reader, and a volatile writer drops what it
         publishes meanwhile. After a cloud has arrived, both ends of both topics are matched.
+        A loaded node may still be working through the priming frames then, so we wait for
+        the cloud of the last one (the newest frame is never dropped) before forgetting.
         Tests then start at a later stamp, which the node takes as a new window.
 
         :param make_image: a callable ``stamp -> Image``
         :param timeout: seconds
         :returns: whether a cloud arrived
         """
-        stamp = 1.0
+        stamp, last = 1.0, None
         end = time.monotonic() + timeout
         while not self.clouds and time.monotonic() < end:
             self.image_pub.publish(make_image(stamp))
-            stamp += 0.1
+            stamp, last = stamp + 0.1, stamp
             self.spin(0.1)
         primed = bool(self.clouds)
+        if primed:
+            self.wait_for(lambda: any(_seconds(c.header.stamp) >= last - 1e-6
+                                      for c in self.clouds), 10)
+            self.spin(0.1)
         self.clouds.clear()
         return primed
 

@@ -12,7 +12,7 @@ from pedmtl_ros.ros.detector_node import (FASTDDS_DEFAULT_SEGMENT, large_image_w
                                           PARAMETERS, timing_summary)
 import pytest
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
-from ros_harness import Harness, NODE, start_node
+from ros_harness import Harness, NODE, start_node, stop
 from sensor_msgs.msg import Image
 import torch
 
@@ -54,24 +54,36 @@ def run(tmp_path, checkpoint):
         return process, harness, log
 
     yield launch
-    for process, harness in started:
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-            process.wait(timeout=20)
+    hung = []
+    for index, (process, harness) in enumerate(started):
+        if process.poll() is None and stop(process) is None:
+            hung.append((tmp_path / f'node{index}.log').read_text()[-4000:])
         harness.close()
+    assert not hung, 'detector_node did not exit within 20 s of SIGTERM:\n' + hung[0]
 
 
 def _image(seed, size=(120, 200)):
     return np.random.default_rng(seed).integers(0, 256, size + (3,), dtype=np.uint8)
 
 
-def _send(harness, stamps, bad=None, pause=0.08):
-    """Publish one frame per stamp; ``bad`` maps an index to a broken message to send first."""
+def _send(harness, stamps, bad=None, pause=0.08, log=None):
+    """
+    Publish one frame per stamp, each after the node has answered the one before.
+
+    The node keeps only the newest frame, so on a loaded machine frames published faster than
+    it works are dropped by design; waiting for each cloud (and for each bad message's warning
+    in ``log``) makes the tests independent of the machine's speed. ``bad`` maps an index to
+    ``(broken message, the warning it causes)``, sent before that frame.
+    """
     for index, stamp in enumerate(stamps):
         if bad and index in bad:
-            harness.image_pub.publish(bad[index])
-            harness.spin(pause)
+            message, problem = bad[index]
+            harness.image_pub.publish(message)
+            assert harness.wait_for(lambda: problem in log.read_text(), 20), log.read_text()
+        count = len(harness.clouds)
         harness.image_pub.publish(rgb_to_image(_image(index), make_header(stamp, 'camera')))
+        assert harness.wait_for(lambda: len(harness.clouds) > count, 20), \
+            f'no cloud for the frame stamped {stamp}'
         harness.spin(pause)
 
 
@@ -115,14 +127,12 @@ def test_detector_node_stamps_fields_unknown_then_known(run):
 def test_detector_node_survives_bad_input(run):
     process, harness, log = run()
     stamps = [200.0 + i / FPS for i in range(8)]
-    _send(harness, stamps, bad=dict(zip([1, 2, 3, 4], _broken())))
-    assert harness.wait_for(lambda: len(harness.clouds) >= len(stamps) - 1, 20), log.read_text()
+    problems = ('unsupported encoding', 'step 200 is less than', 'data has 100 bytes',
+                'zero-size image')
+    _send(harness, stamps, bad=dict(zip([1, 2, 3, 4], zip(_broken(), problems))), log=log)
     assert process.poll() is None
-    assert {stamp_to_seconds(c.header.stamp) for c in harness.clouds} <= set(stamps)
-    text = log.read_text()
-    for problem in ('unsupported encoding', 'step 200 is less than', 'data has 100 bytes',
-                    'zero-size image'):
-        assert problem in text, text
+    assert [stamp_to_seconds(c.header.stamp) for c in harness.clouds] == stamps
+    assert log.read_text().count('bad image skipped') == len(problems)
 
 
 def test_detector_node_resets_window_on_bag_loop(run):
@@ -149,8 +159,7 @@ def test_detector_node_publishes_empty_frames(run):
 def test_detector_node_sigterm_exits_zero(run):
     process, harness, log = run()
     _send(harness, [500.0, 500.1, 500.2])
-    process.send_signal(signal.SIGTERM)
-    assert process.wait(timeout=20) == 0
+    assert stop(process) == 0, log.read_text()[-4000:]
     assert 'Traceback' not in log.read_text()
 
 
@@ -181,19 +190,26 @@ def test_detector_node_parameters_visible(run, checkpoint):
 def test_detector_node_use_sim_time(run):
     from diagnostic_msgs.msg import DiagnosticArray
     from rosgraph_msgs.msg import Clock
-    _, harness, _ = run(use_sim_time=True)
+    process, harness, log = run(use_sim_time=True)
     clock_pub = harness.node.create_publisher(Clock, '/clock', 10)
     diagnostics = []
     harness.node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
     sim = make_header(5000.0, '').stamp
 
     def sim_stamped():
-        clock_pub.publish(Clock(clock=sim))
-        return any(stamp_to_seconds(d.header.stamp) >= 5000.0 for d in diagnostics)
+        return [d for d in diagnostics if stamp_to_seconds(d.header.stamp) >= 5000.0]
 
-    assert harness.wait_for(sim_stamped, 20)
-    assert all(stamp_to_seconds(d.header.stamp) < 5001.0 for d in diagnostics
-               if stamp_to_seconds(d.header.stamp) >= 5000.0)
+    def tick():
+        clock_pub.publish(Clock(clock=sim))
+        return sim_stamped()
+
+    assert harness.wait_for(tick, 20)
+    # the clock stops, as a paused bag's does: diagnostics go on at 1 Hz of steady time, stamped
+    # with the frozen sim time, and SIGTERM still ends the node
+    seen = len(sim_stamped())
+    assert harness.wait_for(lambda: len(sim_stamped()) >= seen + 2, 10)
+    assert all(5000.0 <= stamp_to_seconds(d.header.stamp) < 5001.0 for d in sim_stamped())
+    assert stop(process) == 0, log.read_text()[-4000:]
 
 
 def test_detector_node_bad_checkpoint_stops_with_one_line(tmp_path):
@@ -366,8 +382,7 @@ def test_detector_node_sigterm_during_inference_exits_zero(run):
     for msg in big[20:23]:
         harness.image_pub.publish(msg)
         harness.spin(0.005)
-    process.send_signal(signal.SIGTERM)
-    assert process.wait(timeout=20) == 0
+    assert stop(process) == 0, log.read_text()[-4000:]
     assert 'Traceback' not in log.read_text()
 
 
