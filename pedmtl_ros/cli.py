@@ -247,7 +247,8 @@ def cmd_play(args):
     :returns: the exit code
     """
     from pedmtl_ros.ros.player import play
-    play(args.bag, args.rate, args.loop, args.clock, args.topics or None, args.wait)
+    play(args.bag, args.rate, args.loop, args.clock, args.topics or None, args.wait,
+         delay_s=args.delay)
     return 0
 
 
@@ -559,6 +560,8 @@ def build_parser():
     play.add_argument('--topics', nargs='+', help='only these topics')
     play.add_argument('--wait', type=float, default=2.0,
                       help='seconds to wait for subscribers on every topic first (2)')
+    play.add_argument('--delay', type=float, default=0.0,
+                      help='seconds to sleep before every pass, as ros2 bag play --delay (0)')
     play.set_defaults(func=cmd_play)
     return parser
 

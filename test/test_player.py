@@ -11,7 +11,7 @@ import rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_harness import INSTALL, ros_env
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 
 PEDMTL = INSTALL / 'lib' / 'pedmtl_ros' / 'pedmtl'
 pytestmark = pytest.mark.skipif(not PEDMTL.exists(), reason='no colcon install (make install)')
@@ -25,13 +25,14 @@ def bag(tmp_path_factory):
     return out
 
 
-def _listen(domain, argv, seconds=30):
+def _listen(domain, argv, seconds=40):
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)
     node = rclpy.create_node('play_listener', context=context)
-    images, clocks = [], []
+    images, clocks, infos = [], [], []
     qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     node.create_subscription(Image, bags.IMAGE_TOPIC, images.append, qos)
+    node.create_subscription(CameraInfo, bags.INFO_TOPIC, infos.append, qos)
     node.create_subscription(Clock, '/clock', clocks.append, 100)
     executor = rclpy.executors.SingleThreadedExecutor(context=context)
     executor.add_node(node)
@@ -42,23 +43,32 @@ def _listen(domain, argv, seconds=30):
         executor.spin_once(timeout_sec=0.02)
     quiet = 0
     while quiet < 10:  # drain what is still queued: one callback per spin
-        before = len(images) + len(clocks)
+        before = len(images) + len(clocks) + len(infos)
         executor.spin_once(timeout_sec=0.05)
-        quiet = quiet + 1 if len(images) + len(clocks) == before else 0
+        quiet = quiet + 1 if len(images) + len(clocks) + len(infos) == before else 0
     output = process.communicate(timeout=10)[0] if process.poll() is not None else ''
     if process.poll() is None:
         process.kill()
     executor.shutdown()
     node.destroy_node()
     rclpy.shutdown(context=context)
-    return process.returncode, output, images, clocks
+    return process.returncode, output, images, clocks, infos
+
+
+# Discovery matches the two ends of a topic one at a time. A subscriber on every played topic
+# ends the player's --wait once its writers know our readers, however slow that is; our readers
+# may learn of its writers later still (seconds on a loaded machine), and drop what arrives
+# meanwhile, so --delay gives them that time before the first message.
+MATCHED = ['--wait', '30', '--delay', '5']
 
 
 def test_play_publishes_every_image_with_recorded_stamps(bag):
     domain = 150 + os.getpid() % 50
-    code, output, images, clocks = _listen(domain, [str(bag), '--clock', '--rate', '2.0'])
+    argv = [str(bag), '--clock', '--rate', '2.0'] + MATCHED
+    code, output, images, clocks, infos = _listen(domain, argv)
     assert code == 0, output
     assert 'played 24 messages' in output  # 12 images and 12 camera infos
+    assert len(infos) == 12
     stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in images]
     assert stamps == pytest.approx([i / 30 for i in range(12)], abs=1e-6)
     assert [int(np.asarray(m.data)[0]) for m in images] == [i * 10 for i in range(12)]
@@ -69,7 +79,10 @@ def test_play_publishes_every_image_with_recorded_stamps(bag):
 
 def test_play_topic_filter_and_bad_bag(bag, tmp_path):
     domain = 151 + os.getpid() % 50
-    code, output, images, _ = _listen(domain, [str(bag), '--topics', bags.INFO_TOPIC])
-    assert code == 0 and images == [] and 'played 12 messages' in output
-    code, output, _, _ = _listen(domain, [str(tmp_path / 'nothing')], seconds=20)
+    code, output, images, _, infos = _listen(domain, [str(bag), '--topics', bags.INFO_TOPIC] +
+                                             MATCHED)
+    assert code == 0 and images == [] and len(infos) == 12 and 'played 12 messages' in output
+    code, output, *_ = _listen(domain, [str(tmp_path / 'nothing')], seconds=20)
     assert code == 2 and output.startswith('pedmtl: error: ') and output.count('\n') == 1
+    code, output, *_ = _listen(domain, [str(bag), '--delay', '-1'], seconds=20)
+    assert code == 2 and output.count('\n') == 1 and 'delay' in output

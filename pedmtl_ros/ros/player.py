@@ -40,7 +40,7 @@ def _stamp(nanos):
 
 
 def play(path, rate=1.0, loop=False, clock=False, topics=None, wait_s=2.0, clock_hz=40.0,
-         log=print):
+         log=print, delay_s=0.0):
     """
     Play a bag until its end (or forever with ``loop``).
 
@@ -52,13 +52,16 @@ def play(path, rate=1.0, loop=False, clock=False, topics=None, wait_s=2.0, clock
     :param wait_s: at most this many seconds to wait for a subscriber on every topic
     :param clock_hz: the ``/clock`` rate while waiting between messages
     :param log: where progress lines go
+    :param delay_s: seconds to sleep before every pass, as ``ros2 bag play --delay``
     :returns: the number of messages published
     :raises InputError: when the bag is unreadable or names an unknown topic
-    :raises ValueError: for a non-positive rate
+    :raises ValueError: for a non-positive rate or a negative wait or delay
     """
     from rosbags.rosbag2 import Reader
     if not rate > 0:
         raise ValueError(f'rate must be positive, got {rate}')
+    if not (wait_s >= 0 and delay_s >= 0):
+        raise ValueError(f'wait and delay must be >= 0 s, got {wait_s} and {delay_s}')
     try:
         reader = Reader(path)
         reader.open()
@@ -87,6 +90,7 @@ def play(path, rate=1.0, loop=False, clock=False, topics=None, wait_s=2.0, clock
         sent = 0
         try:
             while True:
+                time.sleep(delay_s)
                 start_wall = time.monotonic()
                 first = None
                 for connection, timestamp, raw in reader.messages(connections=chosen):
@@ -114,9 +118,11 @@ def play(path, rate=1.0, loop=False, clock=False, topics=None, wait_s=2.0, clock
                 if not loop or not rclpy.ok():
                     break
         finally:
+            # a reliable reader that missed a message gets it again after the writer's next
+            # heartbeat (Fast DDS: every 3 s), so wait longer than that for the last ones
             for publisher in list(publishers.values()) + [clock_pub]:
                 if publisher is not None and rclpy.ok():
-                    publisher.wait_for_all_acked(Duration(seconds=1.0))
+                    publisher.wait_for_all_acked(Duration(seconds=5.0))
             time.sleep(0.3)  # let the transport flush what was acknowledged last
             node.destroy_node()
             rclpy.try_shutdown()
