@@ -57,9 +57,9 @@ def _listen(domain, argv, seconds=40):
 
 # Discovery matches the two ends of a topic one at a time. A subscriber on every played topic
 # ends the player's --wait once its writers know our readers, however slow that is; our readers
-# may learn of its writers later still (seconds on a loaded machine), and drop what arrives
-# meanwhile, so --delay gives them that time before the first message.
-MATCHED = ['--wait', '30', '--delay', '5']
+# may learn of its writers later and drop what arrives meanwhile, which the player's history
+# (history_depth) lets them ask for again. --delay adds a second of margin.
+MATCHED = ['--wait', '30', '--delay', '1']
 
 
 def test_play_publishes_every_image_with_recorded_stamps(bag):
@@ -86,3 +86,16 @@ def test_play_topic_filter_and_bad_bag(bag, tmp_path):
     assert code == 2 and output.startswith('pedmtl: error: ') and output.count('\n') == 1
     code, output, *_ = _listen(domain, [str(bag), '--delay', '-1'], seconds=20)
     assert code == 2 and output.count('\n') == 1 and 'delay' in output
+
+
+def test_history_depth_holds_seconds_of_playback_within_budget():
+    from pedmtl_ros.ros.player import history_depth
+    assert history_depth(12, 366_666_667, 2.0, 365) == 12  # the whole small bag
+    assert history_depth(1800, 60 * 10**9, 1.0, 40_000) == 120  # 4 s at 30 Hz
+    assert history_depth(1800, 60 * 10**9, 2.0, 40_000) == 240  # twice as fast
+    assert history_depth(1800, 60 * 10**9, 1.0, 6_220_800) == 2**28 // 6_220_800  # 1080p raw
+    assert history_depth(5, 10**9, 1.0, 2**30) == 10  # never under the usual default
+    assert history_depth(0, 0, 1.0, 0) == 10
+    for bad in ((-1, 0, 1.0, 0), (1, -1, 1.0, 0), (1, 0, 0.0, 0), (1, 0, 1.0, -5)):
+        with pytest.raises(ValueError):
+            history_depth(*bad)

@@ -9,6 +9,7 @@ clock periods after the last message.
 """
 
 import importlib
+import math
 import time
 
 from pedmtl_ros.errors import InputError
@@ -32,6 +33,32 @@ def message_class(msgtype):
         return getattr(importlib.import_module(f'{package}.{kind}'), name)
     except (ValueError, ImportError, AttributeError):
         raise InputError(msgtype, 'message type not available in this ROS install') from None
+
+
+def history_depth(count, duration_ns, rate, message_bytes, seconds=4.0, budget_bytes=2**28):
+    """
+    Size a topic's publisher history to hold ``seconds`` of playback, within a memory budget.
+
+    A reliable reader that missed a message (it had not yet matched the writer, or a transport
+    dropped it) asks for it again after the writer's next heartbeat, every 3 s in Fast DDS;
+    the writer can resend only what its KEEP_LAST history still holds.
+
+    :param count: the topic's messages in the bag
+    :param duration_ns: the bag's duration in nanoseconds
+    :param rate: the playback speed factor
+    :param message_bytes: the size of one of the topic's messages
+    :param seconds: how much wall time of playback to keep
+    :param budget_bytes: at most this much history (256 MiB)
+    :returns: the depth: at least 10 (the usual default), else at most ``count``, the
+        seconds' worth and the budget's worth
+    :raises ValueError: for a negative count, duration or size, or a non-positive rate
+    """
+    if count < 0 or duration_ns < 0 or message_bytes < 0 or not rate > 0:
+        raise ValueError(f'need count, duration and size >= 0 and rate > 0, got {count}, '
+                         f'{duration_ns}, {message_bytes} and {rate}')
+    per_second = count / (duration_ns / 1e9) if duration_ns > 0 else count
+    wanted = min(count, math.ceil(per_second * rate * seconds))
+    return max(10, min(wanted, budget_bytes // max(message_bytes, 1)))
 
 
 def _stamp(nanos):
@@ -77,9 +104,13 @@ def play(path, rate=1.0, loop=False, clock=False, topics=None, wait_s=2.0, clock
         chosen = [c for c in reader.connections if topics is None or c.topic in topics]
         rclpy.init()
         node = rclpy.create_node('pedmtl_player')
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        publishers = {c.id: node.create_publisher(message_class(c.msgtype), c.topic, qos)
-                      for c in chosen}
+        publishers = {}
+        for c in chosen:
+            first = next(reader.messages(connections=[c]), (None, None, b''))[2]
+            depth = history_depth(c.msgcount, reader.duration, rate, len(first))
+            publishers[c.id] = node.create_publisher(
+                message_class(c.msgtype), c.topic,
+                QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE))
         clock_pub = node.create_publisher(Clock, '/clock', 10) if clock else None
         # give subscribers up to wait_s to match every topic, as `ros2 bag play` users wait
         # with --delay; a topic nobody subscribes to does not hold playback past wait_s
