@@ -212,6 +212,24 @@ def test_detector_node_use_sim_time(run):
     assert stop(process) == 0, log.read_text()[-4000:]
 
 
+def test_spin_until_shutdown_takes_a_racing_shutdown_as_the_end():
+    from pedmtl_ros.ros.detector_node import RCLError, spin_until_shutdown
+    from rclpy.executors import ExternalShutdownException
+
+    def raising(exc):
+        def spin(node):
+            raise exc
+        return spin
+
+    invalid = RCLError('failed to initialize wait set: the given context is not valid')
+    for exc in (ExternalShutdownException(), KeyboardInterrupt(), invalid):
+        assert spin_until_shutdown(None, raising(exc), ok=lambda: False) is None
+    with pytest.raises(RCLError):  # the context is up: a real rcl failure
+        spin_until_shutdown(None, raising(invalid), ok=lambda: True)
+    with pytest.raises(ValueError):
+        spin_until_shutdown(None, raising(ValueError('x')), ok=lambda: False)
+
+
 def test_detector_node_bad_checkpoint_stops_with_one_line(tmp_path):
     from ros_harness import ros_env
     import subprocess

@@ -34,11 +34,14 @@ import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data,
                        QoSPolicyKind, QoSProfile, ReliabilityPolicy)
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
+
+RCLError = _rclpy.RCLError
 
 # frames whose timings /diagnostics summarises
 TIMING_WINDOW = 600
@@ -517,6 +520,29 @@ def markers(table, header):
     return array
 
 
+def spin_until_shutdown(node, spin=rclpy.spin, ok=rclpy.ok):
+    """
+    Spin a node until SIGINT, SIGTERM or another shutdown of its context.
+
+    rclpy's signal thread shuts the context down while the executor runs, so the shutdown can
+    surface as ``ExternalShutdownException``, ``KeyboardInterrupt`` or, when it lands between
+    the executor's check and its next wait set, as an ``RCLError`` about an invalid context.
+    An ``RCLError`` while the context is still up is a real error and propagates.
+
+    :param node: the node
+    :param spin: ``rclpy.spin`` (a parameter for tests)
+    :param ok: ``rclpy.ok`` (a parameter for tests)
+    :raises RCLError: for an rcl failure that is not the shutdown
+    """
+    try:
+        spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except RCLError:
+        if ok():
+            raise
+
+
 def main(args=None):
     """
     Run the node until SIGINT or SIGTERM; exit 0 then, 2 on a startup error.
@@ -529,7 +555,7 @@ def main(args=None):
     code = 0
     try:
         node = DetectorNode()
-        rclpy.spin(node)
+        spin_until_shutdown(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (PedmtlError, ValueError) as exc:

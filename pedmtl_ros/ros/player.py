@@ -16,8 +16,11 @@ from pedmtl_ros.errors import InputError
 import rclpy
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
+
+RCLError = _rclpy.RCLError
 
 
 def message_class(msgtype):
@@ -148,12 +151,18 @@ def play(path, rate=1.0, loop=False, clock=False, topics=None, wait_s=2.0, clock
                         time.sleep(1.0 / clock_hz)
                 if not loop or not rclpy.ok():
                     break
+        except RCLError:  # a publish raced the shutdown by SIGINT/SIGTERM
+            if rclpy.ok():
+                raise
         finally:
             # a reliable reader that missed a message gets it again after the writer's next
             # heartbeat (Fast DDS: every 3 s), so wait longer than that for the last ones
-            for publisher in list(publishers.values()) + [clock_pub]:
-                if publisher is not None and rclpy.ok():
-                    publisher.wait_for_all_acked(Duration(seconds=5.0))
+            try:
+                for publisher in list(publishers.values()) + [clock_pub]:
+                    if publisher is not None and rclpy.ok():
+                        publisher.wait_for_all_acked(Duration(seconds=5.0))
+            except RCLError:  # shut down meanwhile: nothing more to wait for
+                pass
             time.sleep(0.3)  # let the transport flush what was acknowledged last
             node.destroy_node()
             rclpy.try_shutdown()
