@@ -7,6 +7,7 @@ newest frame to a worker thread, which samples by stamp, converts, runs the stre
 """
 
 from collections import deque
+import ctypes
 import math
 import os
 import sys
@@ -520,6 +521,32 @@ def markers(table, header):
     return array
 
 
+def pin_malloc(libc=None, mmap_threshold=32 << 20, trim_threshold=64 << 20):
+    """
+    Fix glibc's mmap and trim thresholds, so the node's resident memory has one regime.
+
+    Frames allocate and free blocks of several MB (about 17 MB in the soak; which tensor was
+    not traced). glibc serves such a block with mmap and returns it on free, until a free
+    raises its dynamic mmap threshold; from then on the block lives on the heap and stays
+    resident. That step came at a random time in a 10-minute soak (+17 MB, 5.8%, at 144 s),
+    which reads like growth. Fixed thresholds switch the dynamic adjustment off and keep
+    such blocks on the heap from the first frame, so warm-up reaches the high-water mark.
+
+    :param libc: the C library (``None``: load glibc; a parameter for tests)
+    :param mmap_threshold: bytes from which an allocation is mmapped (32 MiB, glibc's most)
+    :param trim_threshold: free bytes at the heap top before it is given back (64 MiB)
+    :returns: whether both thresholds were set (``False`` without glibc)
+    """
+    if libc is None:
+        try:
+            libc = ctypes.CDLL('libc.so.6')
+        except OSError:
+            return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    return bool(libc.mallopt(m_mmap_threshold, mmap_threshold) and
+                libc.mallopt(m_trim_threshold, trim_threshold))
+
+
 def spin_until_shutdown(node, spin=rclpy.spin, ok=rclpy.ok):
     """
     Spin a node until SIGINT, SIGTERM or another shutdown of its context.
@@ -550,6 +577,7 @@ def main(args=None):
     :param args: ROS arguments (default: ``sys.argv``)
     :returns: the exit code
     """
+    pin_malloc()
     rclpy.init(args=args)
     node = None
     code = 0
