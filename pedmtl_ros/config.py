@@ -171,7 +171,7 @@ def preset(name, **overrides):
     if name not in PRESETS:
         raise ValueError(f'unknown preset {name!r}; choose from {sorted(PRESETS)}')
     text = (config_dir() / PRESETS[name]).read_text(encoding='utf-8')
-    hidden = {'paper': (64, 64, 64), 'edge': (32, 32, 32), 'edge16': (16, 16, 16)}[name]
+    hidden = {'paper': (64, 64, 64), 'edge': (32, 32, 32), 'edge16': (20, 20, 20)}[name]
     values = {'cfg_text': text, 'class_names': PIE_CLASSES, 'lstm_hidden': hidden,
               'name': name}
     values.update(overrides)

@@ -49,7 +49,7 @@ def test_preset_paper_and_edge():
     assert edge.tap_layer == 17 and edge.name == 'edge'
     edge16 = preset('edge16')
     assert paper.intent_pool == edge.intent_pool == edge16.intent_pool == 1
-    assert edge16.lstm_hidden == (16, 16, 16) and 'width=640' in edge16.cfg_text
+    assert edge16.lstm_hidden == (20, 20, 20) and 'width=640' in edge16.cfg_text
     with pytest.raises(ValueError, match='unknown preset'):
         preset('huge')
 
