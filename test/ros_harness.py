@@ -6,6 +6,7 @@ import signal
 import subprocess
 import time
 
+from pedmtl_ros.ros.conversions import stamp_to_seconds
 import rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, PointCloud2
@@ -73,10 +74,6 @@ def stop(process, signum=signal.SIGTERM, timeout=20):
             process.kill()
             process.wait()
         return None
-
-
-def _seconds(stamp):
-    return stamp.sec + stamp.nanosec * 1e-9
 
 
 class Harness:
@@ -163,7 +160,7 @@ class Harness:
             self.spin(0.1)
         primed = bool(self.clouds)
         if primed:
-            self.wait_for(lambda: any(_seconds(c.header.stamp) >= last - 1e-6
+            self.wait_for(lambda: any(stamp_to_seconds(c.header.stamp) >= last - 1e-6
                                       for c in self.clouds), 10)
             self.spin(0.1)
         self.clouds.clear()

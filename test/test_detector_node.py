@@ -307,8 +307,7 @@ def test_detector_node_with_real_player_loop(run, tmp_path):
         # 15 frames at 30 Hz, sampled at 10 fps: 5 per pass; wait for two loops
         assert harness.wait_for(lambda: len(harness.clouds) >= 11, 30), log.read_text()
     finally:
-        player.send_signal(signal.SIGINT)
-        player.wait(timeout=20)
+        assert stop(player, signal.SIGINT) is not None, 'pedmtl play ignored SIGINT for 20 s'
     stamps = [stamp_to_seconds(c.header.stamp) for c in harness.clouds]
     bag_stamps = {round(i / 30, 6) for i in range(15)}
     assert {round(s, 6) for s in stamps} <= bag_stamps
