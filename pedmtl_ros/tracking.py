@@ -22,48 +22,77 @@ def iou_matrix(a, b):
     return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
 
 
+# track-detection pairs up to which IoU is computed on Python floats, not with numpy
+PAIRS_IN_PYTHON = 64
+
+
+def _iou(a, b):
+    # the IoU of two xyxy boxes, as iou_matrix computes it
+    inter = max(min(a[2], b[2]) - max(a[0], b[0]), 0.0) * max(min(a[3], b[3]) -
+                                                              max(a[1], b[1]), 0.0)
+    union = (max(a[2] - a[0], 0.0) * max(a[3] - a[1], 0.0) +
+             max(b[2] - b[0], 0.0) * max(b[3] - b[1], 0.0) - inter)
+    return inter / max(union, 1e-12) if union > 0 else 0.0
+
+
 class _Track:
-    """Kalman state ``[cx, cy, w, h, vcx, vcy, vw, vh]`` of one track."""
+    """
+    One track: a constant-velocity Kalman filter over ``cx, cy, w, h``.
 
-    F = np.eye(8) + np.eye(8, k=4)
-    H = np.eye(4, 8)
+    The motion model moves each coordinate by its own velocity, and the process and
+    measurement noises are diagonal, so the track's 8x8 covariance stays four independent
+    2x2 blocks (a coordinate and its velocity); the track keeps just those.
+    """
 
-    def __init__(self, track_id, box):
-        x1, y1, x2, y2 = box
+    __slots__ = ('id', 'missed', 'x', 'v', 'pp', 'pv', 'vv')
+
+    def __init__(self, track_id, z):
+        scale = max(z[3], 1.0)
         self.id = track_id
-        self.x = np.array([(x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1, 0, 0, 0, 0], float)
-        scale = max(self.x[3], 1.0)
-        self.P = np.diag([scale, scale, scale, scale, 10 * scale, 10 * scale, scale, scale])
         self.missed = 0
-        self.hits = 1
-
-    def _noise(self):
-        s = max(self.x[3], 1.0) / 20.0
-        return np.diag([s, s, s, s, s / 4, s / 4, s / 4, s / 4]) ** 2
+        self.x = list(z)  # cx, cy, w, h
+        self.v = [0.0] * 4  # their velocities per frame
+        self.pp = [scale] * 4  # var(position)
+        self.pv = [0.0] * 4  # cov(position, velocity)
+        self.vv = [10 * scale, 10 * scale, scale, scale]  # var(velocity)
 
     def predict(self):
-        self.x = self.F @ self.x
-        self.P = self.F @ self.P @ self.F.T + self._noise()
-        self.x[2:4] = np.maximum(self.x[2:4], 1.0)
+        x, v, pp, pv, vv = self.x, self.v, self.pp, self.pv, self.vv
+        for i in range(4):
+            x[i] += v[i]
+        q = (max(x[3], 1.0) / 20.0) ** 2  # process noise of the positions (velocities: /16)
+        for i in range(4):
+            pp[i] += 2 * pv[i] + vv[i] + q
+            pv[i] += vv[i]
+            vv[i] += q / 16
+        x[2], x[3] = max(x[2], 1.0), max(x[3], 1.0)
 
-    def update(self, box):
-        x1, y1, x2, y2 = box
-        z = np.array([(x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1])
-        r = np.diag([(0.05 * max(z[3], 1.0)) ** 2] * 4)
-        s = self.H @ self.P @ self.H.T + r
-        k = self.P @ self.H.T @ np.linalg.inv(s)
-        self.x = self.x + k @ (z - self.H @ self.x)
-        self.P = (np.eye(8) - k @ self.H) @ self.P
+    def correct(self, z):
+        x, v, pp, pv, vv = self.x, self.v, self.pp, self.pv, self.vv
+        r = (0.05 * max(z[3], 1.0)) ** 2  # measurement noise
+        for i in range(4):
+            gain_p, gain_v = pp[i] / (pp[i] + r), pv[i] / (pp[i] + r)
+            innovation = z[i] - x[i]
+            x[i] += gain_p * innovation
+            v[i] += gain_v * innovation
+            vv[i] -= gain_v * pv[i]
+            pp[i] *= 1 - gain_p
+            pv[i] *= 1 - gain_p
         self.missed = 0
-        self.hits += 1
 
     def box(self):
-        cx, cy, w, h = self.x[:4]
-        return np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
+        cx, cy, w, h = self.x
+        return (cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2)
 
 
 class IoUTracker:
-    """Give detections stable ids: predict tracks, match greedily by IoU, age out the lost."""
+    """
+    Give detections stable ids: predict tracks, match greedily by IoU, age out the lost.
+
+    The node runs it on every frame right after the network. A street scene has a few tracks,
+    and numpy calls on arrays that small cost several times the arithmetic, so the filters
+    work on Python floats, and IoU goes to numpy only beyond :data:`PAIRS_IN_PYTHON` pairs.
+    """
 
     def __init__(self, iou_threshold=0.3, max_missed=10):
         """
@@ -85,6 +114,23 @@ class IoUTracker:
         """Drop every track (ids keep counting up, so none is reused)."""
         self.tracks = []
 
+    def boxes(self):
+        """
+        Give the tracks' current boxes.
+
+        :returns: ``[T, 4]`` xyxy
+        """
+        return np.array([t.box() for t in self.tracks], dtype=np.float64).reshape(-1, 4)
+
+    def _candidates(self, predicted, boxes):
+        # (iou, track, detection) of every pair at or above the threshold
+        if len(predicted) * len(boxes) <= PAIRS_IN_PYTHON:
+            return [(iou, t, d) for t, a in enumerate(predicted) for d, b in enumerate(boxes)
+                    for iou in (_iou(a, b),) if iou >= self.iou_threshold]
+        iou = iou_matrix(predicted, boxes)  # [T, K]
+        t, d = np.nonzero(iou >= self.iou_threshold)
+        return list(zip(iou[t, d].tolist(), t.tolist(), d.tolist()))
+
     def update(self, boxes):
         """
         Advance one frame.
@@ -92,37 +138,28 @@ class IoUTracker:
         :param boxes: ``[K, 4]`` xyxy detections of this frame
         :returns: ``[K]`` int32 track ids, in the order of ``boxes``
         """
-        boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4).tolist()
         for track in self.tracks:
             track.predict()
-        ids = np.zeros(len(boxes), dtype=np.int32)
-        unmatched = set(range(len(boxes)))
-        if self.tracks and len(boxes):
-            iou = iou_matrix([t.box() for t in self.tracks], boxes)
-            pairs = sorted(((iou[t, d], t, d) for t in range(len(self.tracks))
-                            for d in range(len(boxes)) if iou[t, d] >= self.iou_threshold),
-                           reverse=True)
-            used = set()
-            for _, t, d in pairs:
-                if t in used or d not in unmatched:
-                    continue
-                used.add(t)
-                unmatched.discard(d)
-                self.tracks[t].update(boxes[d])
-                ids[d] = self.tracks[t].id
-            for t, track in enumerate(self.tracks):
-                if t not in used:
-                    track.missed += 1
-        else:
-            for track in self.tracks:
-                track.missed += 1
+            track.missed += 1
+        ids = [0] * len(boxes)
+        pairs = sorted(self._candidates([t.box() for t in self.tracks], boxes), reverse=True)
+        used = set()
+        for _, t, d in pairs:
+            if t in used or ids[d]:
+                continue
+            used.add(t)
+            x1, y1, x2, y2 = boxes[d]
+            self.tracks[t].correct(((x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1))
+            ids[d] = self.tracks[t].id
         self.tracks = [t for t in self.tracks if t.missed <= self.max_missed]
-        for d in sorted(unmatched):
-            track = _Track(self.next_id, boxes[d])
-            self.next_id += 1
-            self.tracks.append(track)
-            ids[d] = track.id
-        return ids
+        for d, (x1, y1, x2, y2) in enumerate(boxes):
+            if not ids[d]:
+                self.tracks.append(_Track(self.next_id, ((x1 + x2) / 2, (y1 + y2) / 2,
+                                                         x2 - x1, y2 - y1)))
+                ids[d] = self.next_id
+                self.next_id += 1
+        return np.array(ids, dtype=np.int32)
 
 
 def count_id_switches(frames):
