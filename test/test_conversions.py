@@ -7,10 +7,11 @@ import numpy as np
 from pedmtl_ros.errors import MessageError
 from pedmtl_ros.ros.conversions import (cloud_to_table, compressed_to_rgb, image_to_rgb,
                                         make_header, rgb_to_image, seconds_to_stamp,
-                                        stamp_to_seconds, table_to_cloud)
+                                        stamp_to_seconds, table_to_cdr, table_to_cloud)
 from pedmtl_ros.schema import INTENT_DTYPE, intent_table
 import pytest
-from sensor_msgs.msg import CompressedImage, Image
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 
 
 def _rgb(h=5, w=7):
@@ -142,3 +143,22 @@ def test_stamp_conversions_round_trip():
     stamp = seconds_to_stamp(12.345678901)
     assert (stamp.sec, stamp.nanosec) == (12, 345678901)
     assert stamp_to_seconds(stamp) == pytest.approx(12.345678901)
+
+
+@pytest.mark.parametrize('frame_id', ['', 'c', 'cam', 'camera', 'kamera_ü', 'x' * 37])
+@pytest.mark.parametrize('rows', [0, 1, 3])
+def test_table_to_cdr_is_the_serialised_cloud(frame_id, rows):
+    # every length of frame id modulo 4 (CDR alignment), a multi-byte character, empty tables
+    table = intent_table(rows)
+    table['u_min'] = np.arange(rows) * 1.5 + 0.25
+    table['p_cross'][:1] = 0.75
+    table['track_id'] = np.arange(rows) + 7
+    header = make_header(1234.5678 + rows, frame_id)
+    cloud = deserialize_message(table_to_cdr(table, header), PointCloud2)
+    assert cloud == table_to_cloud(table, header)
+    assert cloud_to_table(cloud).tobytes() == table.tobytes()  # NaNs included
+
+
+def test_table_to_cdr_rejects_other_dtypes():
+    with pytest.raises(ValueError, match='is not INTENT_DTYPE'):
+        table_to_cdr(np.zeros(2, np.float32), make_header(1.0, 'camera'))
