@@ -13,7 +13,7 @@
     transport: 'raw'
     # sensor_msgs/CameraInfo for intrinsics; empty = use the fx/fy/cx/cy parameters
     camera_info_topic: '/camera/camera_info'
-    # input QoS reliability (depth 1)
+    # input QoS reliability (keep last 10)
     reliability: 'best_effort'
     # minimum detection score
     conf_threshold: 0.25

@@ -156,7 +156,9 @@ def test_table_to_cdr_is_the_serialised_cloud(frame_id, rows):
     header = make_header(1234.5678 + rows, frame_id)
     cloud = deserialize_message(table_to_cdr(table, header), PointCloud2)
     assert cloud == table_to_cloud(table, header)
-    assert cloud_to_table(cloud).tobytes() == table.tobytes()  # NaNs included
+    out = cloud_to_table(cloud)
+    for name in INTENT_DTYPE.names:  # NaN-aware, unlike == on the whole structured array
+        np.testing.assert_array_equal(out[name], table[name])
 
 
 def test_table_to_cdr_rejects_other_dtypes():

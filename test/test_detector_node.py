@@ -8,8 +8,9 @@ import numpy as np
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.ros.conversions import (cloud_to_table, INTENT_FIELDS, make_header, rgb_to_image,
                                         stamp_to_seconds)
-from pedmtl_ros.ros.detector_node import (FASTDDS_DEFAULT_SEGMENT, large_image_warning,
-                                          PARAMETERS, timing_summary)
+from pedmtl_ros.ros.detector_node import (FASTDDS_DEFAULT_SEGMENT, INPUT_DEPTH,
+                                          large_image_warning, NewestDue, PARAMETERS,
+                                          timing_summary, WorkerOnly)
 import pytest
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
 from ros_harness import Harness, NODE, start_node, stop
@@ -122,6 +123,11 @@ def test_detector_node_stamps_fields_unknown_then_known(run):
             assert ((table['intent'] == 0) | (table['intent'] == 1)).all()
             assert ((table['p_cross'] >= 0) & (table['p_cross'] <= 1)).all()
     assert (last['u_max'] > last['u_min']).all() and (last['track_id'] > 0).all()
+    # the bytes between the fields (after ``intent``) are zero, not leftover memory
+    padding = INTENT_FIELDS[-2].offset + 1, INTENT_FIELDS[-1].offset
+    rows = [bytes(c.data)[i:i + cloud.point_step] for c in harness.clouds
+            for i in range(0, len(c.data), cloud.point_step)]
+    assert all(row[padding[0]:padding[1]] == bytes(padding[1] - padding[0]) for row in rows)
 
 
 def test_detector_node_survives_bad_input(run):
@@ -283,6 +289,49 @@ def test_detector_node_diagnostics_report_stale_input(run):
         assert math.isfinite(float(values[key]))
     assert 0 < float(values['engine_ms_p50']) < float(values['latency_ms_p50'])
     assert float(values['transport_ms_p50']) > 0.5 * float(values['latency_ms_p50'])
+
+
+def test_detector_node_counts_every_frame_of_a_burst_as_processed_or_dropped(run):
+    from diagnostic_msgs.msg import DiagnosticArray
+    _, harness, log = run()
+    counts = []
+
+    def on_diagnostics(msg):
+        values = {kv.key: kv.value for s in msg.status for kv in s.values}
+        counts.append({k: int(values[k]) for k in ('received', 'processed', 'dropped',
+                                                   'skipped_by_rate')})
+
+    harness.node.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
+    assert harness.wait_for(lambda: len(counts) >= 2, 10)
+    before = counts[-1]
+    burst = [700.0 + 0.1 * i for i in range(INPUT_DEPTH - 2)]  # all due at 10 fps
+    for index, stamp in enumerate(burst):  # faster than the node works
+        harness.image_pub.publish(rgb_to_image(_image(index), make_header(stamp, 'camera')))
+
+    def delta():
+        return {k: v - before[k] for k, v in counts[-1].items()}
+
+    assert harness.wait_for(lambda: delta()['processed'] + delta()['dropped'] == len(burst),
+                            20), (delta(), log.read_text()[-2000:])
+    assert delta()['received'] == len(burst) and delta()['skipped_by_rate'] == 0
+    # the newest frame is never dropped
+    assert harness.wait_for(lambda: any(abs(stamp_to_seconds(c.header.stamp) - burst[-1]) < 1e-6
+                                        for c in harness.clouds), 10)
+
+
+def test_newest_due_keeps_the_newest_due_frame_and_counts_the_rest():
+    picker = NewestDue()
+    assert picker.pick(iter([1, 2, 3, 4, 5]), lambda item: item != 4) == 5
+    assert (picker.received, picker.skipped, picker.dropped, picker.taken) == (4, 1, 3, 5)
+    assert picker.pick(iter([6, 7]), lambda item: False) is None
+    assert picker.pick(iter([]), lambda item: True) is None
+    assert picker.pick(iter([8]), lambda item: True) == 8
+    assert (picker.received, picker.skipped, picker.dropped, picker.taken) == (5, 3, 3, 8)
+
+
+def test_worker_only_group_keeps_its_entities_from_executors():
+    group = WorkerOnly()
+    assert not group.can_execute(object()) and not group.beginning_execution(object())
 
 
 def test_detector_yaml_matches_declared_defaults():

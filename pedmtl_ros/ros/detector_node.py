@@ -1,9 +1,11 @@
 """
 ``detector_node``: camera images in, pedestrians with crossing intention out.
 
-The node stays thin: it declares parameters, picks QoS, and its image callback only hands the
-newest frame to a worker thread, which samples by stamp, converts, runs the streaming engine
-(:mod:`pedmtl_ros.engine`) and publishes ``/pedestrians/intent``.
+The node stays thin: it declares parameters, picks QoS, and leaves the images to a worker
+thread. The worker takes them from the subscription itself, keeps the newest frame due by
+stamp, converts it, runs the streaming engine (:mod:`pedmtl_ros.engine`) and publishes
+``/pedestrians/intent``. The executor serves everything else (camera info, diagnostics,
+parameters, QoS events).
 """
 
 from collections import deque
@@ -27,11 +29,12 @@ from pedmtl_ros.geometry import (ground_points, PIE_CAMERA_HEIGHT_M, PIE_CAMERA_
                                  PIE_INTRINSICS, PIE_SIZE, scale_intrinsics)
 from pedmtl_ros.ros import conversions
 from pedmtl_ros.sampling import FrameSampler, RESET, SKIP
-from pedmtl_ros.schema import intent_table
+from pedmtl_ros.schema import INTENT_DTYPE
 from pedmtl_ros.tracking import IoUTracker
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
 import rclpy
+from rclpy.callback_groups import CallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
@@ -43,6 +46,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
 
 RCLError = _rclpy.RCLError
+InvalidHandle = _rclpy.InvalidHandle
 
 # frames whose timings /diagnostics summarises
 TIMING_WINDOW = 600
@@ -50,6 +54,12 @@ TIMING_WINDOW = 600
 LATENCY_PARTS = ('transport', 'handoff', 'decode', 'engine', 'output')
 # Fast DDS's default shared-memory segment of a participant, in bytes
 FASTDDS_DEFAULT_SEGMENT = 512 * 1024
+# images the input history holds while the worker runs a frame: the worker drains them after
+# each frame, keeps the newest and counts the others as dropped (at 70 ms a frame, 10 covers
+# cameras up to 140 Hz)
+INPUT_DEPTH = 10
+# how long the worker waits for an image before it checks whether the node is closing
+INPUT_WAIT_NS = 100_000_000
 
 # name -> (default, description, range or choices)
 PARAMETERS = {
@@ -61,7 +71,7 @@ PARAMETERS = {
                   ('raw', 'compressed')),
     'camera_info_topic': ('/camera/camera_info', 'sensor_msgs/CameraInfo for intrinsics; '
                                                  'empty = use the fx/fy/cx/cy parameters', None),
-    'reliability': ('best_effort', 'input QoS reliability (depth 1)',
+    'reliability': ('best_effort', f'input QoS reliability (keep last {INPUT_DEPTH})',
                     ('best_effort', 'reliable')),
     'conf_threshold': (0.25, 'minimum detection score', (0.0, 1.0)),
     'nms_threshold': (0.45, 'NMS IoU threshold (1.0 disables suppression)', (0.0, 1.0)),
@@ -106,41 +116,77 @@ def _descriptor(name, default, description, limits):
     return descriptor
 
 
-class LatestSlot:
-    """Hold only the newest message; count the ones replaced before the worker took them."""
+class WorkerOnly(CallbackGroup):
+    """A callback group that no executor runs: the worker thread takes its messages itself."""
+
+    def can_execute(self, entity):
+        """
+        Keep the entity out of every executor's wait set.
+
+        :param entity: a subscription of this group
+        :returns: ``False``
+        """
+        return False
+
+    def beginning_execution(self, entity):
+        """
+        Refuse to run the entity.
+
+        :param entity: a subscription of this group
+        :returns: ``False``
+        """
+        return False
+
+    def ending_execution(self, entity):
+        """
+        Do nothing: nothing of this group runs.
+
+        :param entity: a subscription of this group
+        """
+
+
+class NewestDue:
+    """
+    Pick, from the images queued while the worker was busy, the newest one it should process.
+
+    The sampler's ``due`` tells frames the processing rate would skip from those it would take;
+    of the due ones, all but the newest are dropped: the node always works on the latest view.
+    ``received`` counts the due frames (those received for processing), ``skipped`` the others.
+    """
 
     def __init__(self):
-        """Create an empty slot."""
-        self._cond = threading.Condition()
-        self._item = None
-        self.dropped = 0
+        """Start with every count at zero."""
         self.received = 0
+        self.skipped = 0
+        self.dropped = 0
 
-    def put(self, item):
+    @property
+    def taken(self):
         """
-        Store an item, dropping an untaken one.
+        Count every image taken from the subscription.
 
-        :param item: the message
+        :returns: ``received + skipped``
         """
-        with self._cond:
-            if self._item is not None:
-                self.dropped += 1
-            self._item = item
+        return self.received + self.skipped
+
+    def pick(self, items, due):
+        """
+        Drain the queued items and keep the newest due one.
+
+        :param items: an iterable of items in arrival order
+        :param due: ``due(item) -> bool``: whether the sampler would use it
+        :returns: the newest due item, or ``None``
+        """
+        newest = None
+        for item in items:
+            if not due(item):
+                self.skipped += 1
+                continue
             self.received += 1
-            self._cond.notify()
-
-    def take(self, timeout):
-        """
-        Wait for and remove the newest item.
-
-        :param timeout: seconds to wait
-        :returns: the item, or ``None`` on time-out
-        """
-        with self._cond:
-            if self._item is None:
-                self._cond.wait(timeout)
-            item, self._item = self._item, None
-            return item
+            if newest is not None:
+                self.dropped += 1
+            newest = item
+        return newest
 
 
 class DetectorNode(Node):
@@ -169,8 +215,8 @@ class DetectorNode(Node):
         self.sampler = FrameSampler(self.fps)
         self.tracker = IoUTracker()
         self.camera_info = None
-        self.slot = LatestSlot()
-        self.stats = {'processed': 0, 'skipped': 0, 'bad': 0, 'resets': 0,
+        self.input = NewestDue()
+        self.stats = {'processed': 0, 'bad': 0, 'resets': 0,
                       'processing_ms': math.nan, 'latency_ms': math.nan, 'last_input': None}
         # (pipeline latency, engine time) of the last frames, for percentiles: bounded
         self.timings = deque(maxlen=TIMING_WINDOW)
@@ -178,7 +224,7 @@ class DetectorNode(Node):
         self._warned = {}
         self._large_images_checked = False
         input_qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=1,
+            history=HistoryPolicy.KEEP_LAST, depth=INPUT_DEPTH,
             reliability=(ReliabilityPolicy.RELIABLE if p['reliability'] == 'reliable'
                          else ReliabilityPolicy.BEST_EFFORT),
             durability=DurabilityPolicy.VOLATILE)
@@ -186,7 +232,13 @@ class DetectorNode(Node):
         events = SubscriptionEventCallbacks(incompatible_qos=self.on_incompatible_qos)
         kind, topic = ((CompressedImage, p['input_topic'] + '/compressed')
                        if p['transport'] == 'compressed' else (Image, p['input_topic']))
-        self.create_subscription(kind, topic, self.on_image, input_qos, event_callbacks=events)
+        # The worker waits on the image subscription and takes its messages itself: no
+        # executor round trip and no hand-off between threads. Its QoS events share the
+        # subscription's middleware listener, so they go in the worker's wait set too: an
+        # entity waited on by two wait sets at once misses its wake-ups under Fast DDS.
+        self.image_sub = self.create_subscription(kind, topic, _taken_by_worker, input_qos,
+                                                  event_callbacks=events,
+                                                  callback_group=WorkerOnly())
         self.input_topic = topic
         if p['camera_info_topic']:
             self.create_subscription(CameraInfo, p['camera_info_topic'], self.on_camera_info,
@@ -211,19 +263,6 @@ class DetectorNode(Node):
             f'{p["reliability"]}), output /pedestrians/intent')
 
     # --- callbacks: never block -------------------------------------------------------------
-    def on_image(self, msg):
-        """
-        Hand the newest frame to the worker.
-
-        :param msg: ``sensor_msgs/Image`` or ``sensor_msgs/CompressedImage``
-        """
-        received = self.get_clock().now().nanoseconds * 1e-9
-        self.stats['last_input'] = time.monotonic()
-        if self.sampler.due(conversions.stamp_to_seconds(msg.header.stamp)):
-            self.slot.put((msg, received, time.perf_counter()))
-        else:
-            self.stats['skipped'] += 1
-
     def on_incompatible_qos(self, event):
         """
         Report, once, a publisher whose QoS cannot reach the image subscription.
@@ -260,8 +299,17 @@ class DetectorNode(Node):
             self.get_logger().warning(message)
 
     def _work(self):
+        wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, len(self.image_sub.event_handlers),
+                                  self.context.handle)
         while self._running:
-            item = self.slot.take(timeout=0.1)
+            try:
+                item = self.next_image(wait_set)
+            except (RCLError, InvalidHandle) as exc:
+                if not self._running or not self.context.ok():
+                    return  # shutting down: the context or the subscription is gone
+                self.warn('take', f'taking an image failed: {exc}')
+                time.sleep(0.1)
+                continue
             if item is None:
                 continue
             try:
@@ -270,12 +318,48 @@ class DetectorNode(Node):
                 self.stats['bad'] += 1
                 self.warn('frame', f'frame skipped: {exc.__class__.__name__}: {exc}')
 
+    def next_image(self, wait_set):
+        """
+        Wait for images, take every queued one and keep the newest due by stamp.
+
+        :param wait_set: the worker's ``_rclpy.WaitSet`` (the image subscription and its QoS
+            events, whose callbacks it runs)
+        :returns: ``(msg, received, received_perf)``: the message, the ROS time in seconds
+            at which it was taken, and ``time.perf_counter()`` then; ``None`` when none came
+            within :data:`INPUT_WAIT_NS` or the rate skips them all
+        """
+        sub = self.image_sub
+        clock = self.get_clock()
+
+        def take():
+            taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            if taken is None:
+                return None
+            return taken[0], clock.now().nanoseconds * 1e-9, time.perf_counter()
+
+        before = self.input.taken
+        with sub.handle:
+            wait_set.clear_entities()
+            wait_set.add_subscription(sub.handle)
+            for handler in sub.event_handlers:
+                handler.add_to_wait_set(wait_set)
+            wait_set.wait(INPUT_WAIT_NS)
+            for handler in sub.event_handlers:
+                event = handler.take_data() if handler.is_ready(wait_set) else None
+                if event is not None:
+                    handler.callback(event)
+            item = self.input.pick(iter(take, None), lambda item: self.sampler.due(
+                conversions.stamp_to_seconds(item[0].header.stamp)))
+        if self.input.taken != before:
+            self.stats['last_input'] = time.monotonic()
+        return item
+
     def process_frame(self, msg, received, received_perf):
         """
         Process one frame: sample, convert, infer, publish.
 
         :param msg: the image message
-        :param received: ROS time in seconds at which the image callback got it
+        :param received: ROS time in seconds at which the worker took it from the subscription
         :param received_perf: ``time.perf_counter()`` then
         """
         taken = time.perf_counter()
@@ -291,7 +375,7 @@ class DetectorNode(Node):
         stamp = conversions.stamp_to_seconds(msg.header.stamp)
         decision, reason = self.sampler.decide(stamp, rgb.shape[:2])
         if decision == SKIP:
-            self.stats['skipped'] += 1
+            self.input.skipped += 1
             return
         if decision == RESET:
             self.engine.reset()
@@ -304,7 +388,7 @@ class DetectorNode(Node):
         result = self.engine.process(rgb)
         engine_end = time.perf_counter()
         table = self.build_table(result, rgb.shape[:2])
-        self.intent_pub.publish(conversions.table_to_cloud(table, msg.header))
+        self.intent_pub.publish(conversions.table_to_cdr(table, msg.header))
         published = time.perf_counter()
         self.stats['processing_ms'] = (published - start) * 1e3
         now = self.get_clock().now().nanoseconds * 1e-9
@@ -333,28 +417,25 @@ class DetectorNode(Node):
 
         :param result: the engine's :class:`~pedmtl_ros.engine.FrameResult`
         :param size: ``(height, width)`` of the source image
-        :returns: a structured array of :data:`~pedmtl_ros.ros.conversions.INTENT_DTYPE`
+        :returns: a structured array of :data:`~pedmtl_ros.schema.INTENT_DTYPE`
         """
         peds = result.pedestrians
-        table = intent_table(len(peds))
+        # the table filled in one go: right after the network, each numpy call on arrays this
+        # small costs more than its arithmetic
+        track_ids = self.tracker.update([p.box for p in peds]).tolist()
         if not peds:
-            self.tracker.update(np.zeros((0, 4)))
-            return table
-        boxes = np.array([p.box for p in peds], dtype=np.float64)
-        table['u_min'], table['v_min'] = boxes[:, 0], boxes[:, 1]
-        table['u_max'], table['v_max'] = boxes[:, 2], boxes[:, 3]
-        table['score'] = [p.score for p in peds]
-        table['p_cross'] = [p.p_cross for p in peds]
-        table['intent'] = [p.intent for p in peds]
-        table['track_id'] = self.tracker.update(boxes)
+            return np.zeros(0, dtype=INTENT_DTYPE)
         if self.camera_info is not None:
             intrinsics = scale_intrinsics(*self.camera_info, size)
         else:
             p = self.params
             intrinsics = scale_intrinsics((p['fx'], p['fy'], p['cx'], p['cy']), PIE_SIZE, size)
-        xyz = ground_points((boxes[:, 0] + boxes[:, 2]) / 2, boxes[:, 3], intrinsics,
-                            self.params['camera_height'], self.params['camera_pitch'])
-        table['x'], table['y'], table['z'] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        xyz = ground_points([(p.box[0] + p.box[2]) / 2 for p in peds], [p.box[3] for p in peds],
+                            intrinsics, self.params['camera_height'],
+                            self.params['camera_pitch']).tolist()
+        table = np.zeros(len(peds), dtype=INTENT_DTYPE)  # zeroed: the padding bytes too
+        table[:] = [(*position, *p.box, p.score, p.p_cross, p.intent, track_id)
+                    for p, position, track_id in zip(peds, xyz, track_ids)]
         return table
 
     def publish_diagnostics(self):
@@ -367,8 +448,8 @@ class DetectorNode(Node):
         status.message = 'stale input' if stale else 'ok'
         values = {'processing_ms': f'{s["processing_ms"]:.2f}',
                   'pipeline_latency_ms': f'{s["latency_ms"]:.2f}',
-                  'received': str(self.slot.received), 'dropped': str(self.slot.dropped),
-                  'processed': str(s['processed']), 'skipped_by_rate': str(s['skipped']),
+                  'received': str(self.input.received), 'dropped': str(self.input.dropped),
+                  'processed': str(s['processed']), 'skipped_by_rate': str(self.input.skipped),
                   'bad_input': str(s['bad']), 'window_resets': str(s['resets']),
                   'buffer_fill': f'{len(self.engine.ring)}/{self.engine.ring.capacity}'}
         with self._timings_lock:
@@ -386,14 +467,19 @@ class DetectorNode(Node):
         self.engine.close()
 
 
+def _taken_by_worker(msg):
+    raise AssertionError("the image subscription is the worker's: no executor runs it")
+
+
 def timing_summary(timings):
     """
     Summarise the last frames' timings for ``/diagnostics``.
 
     The node's overhead is what the pipeline latency (publish time minus image stamp) adds to
     the engine's own time. Its parts (:data:`LATENCY_PARTS`) are: ``transport``, the stamp to
-    the image callback (serialisation, the middleware, the executor); ``handoff``, the
-    callback to the worker taking the frame; ``decode``, the image conversion and sampling;
+    the worker taking the image from the subscription (serialisation, the middleware, the
+    wake-up); ``handoff``, that take to the start of processing (the rest of the queue's
+    drain); ``decode``, the image conversion and sampling;
     ``engine``; and ``output``, the table, the cloud and its publish.
 
     :param timings: ``[(latency_ms, transport_ms, handoff_ms, decode_ms, engine_ms,
@@ -458,7 +544,7 @@ def incompatible_qos_message(topic, policy, reliability):
                 'set -p reliability:=best_effort')
     else:
         hint = (f'the {name.lower()} policy of the publisher cannot serve this subscription '
-                f'(volatile, keep last 1, {reliability}); check it with '
+                f'(volatile, keep last {INPUT_DEPTH}, {reliability}); check it with '
                 f'`ros2 topic info -v {topic}`')
     return (f'incompatible QoS on {topic}: no images will arrive from that publisher; {hint} '
             '(reported once)')
