@@ -328,6 +328,8 @@ class DetectorNode(Node):
             at which it was taken, and ``time.perf_counter()`` then; ``None`` when none came
             within :data:`INPUT_WAIT_NS` or the rate skips them all
         """
+        # rclpy's own rclpy.wait_for_message waits and takes this way (_rclpy.WaitSet and the
+        # subscription handle's take_message); the events are rclpy's EventHandler waitables
         sub = self.image_sub
         clock = self.get_clock()
 
