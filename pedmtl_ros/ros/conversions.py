@@ -188,7 +188,7 @@ def table_to_cdr(table, header):
     Serialise a table as the CDR of :func:`table_to_cloud`'s message, without building it.
 
     Publishing these bytes is what publishing the message does after its conversion from
-    Python; the node saves that conversion (0.1-0.2 ms a frame right after the network).
+    Python; the node saves that conversion, which is slow right after the network has run.
     The constant parts come from the middleware's own serialisation of an empty cloud.
 
     :param table: a structured array of :data:`INTENT_DTYPE`

@@ -480,9 +480,9 @@ def timing_summary(timings):
     The node's overhead is what the pipeline latency (publish time minus image stamp) adds to
     the engine's own time. Its parts (:data:`LATENCY_PARTS`) are: ``transport``, the stamp to
     the worker taking the image from the subscription (serialisation, the middleware, the
-    wake-up); ``handoff``, that take to the start of processing (the rest of the queue's
-    drain); ``decode``, the image conversion and sampling;
-    ``engine``; and ``output``, the table, the cloud and its publish.
+    wake-up, and any wait while the worker finished the frame before); ``handoff``, that
+    take to the start of processing (the rest of the queue's drain); ``decode``, the image
+    conversion and sampling; ``engine``; and ``output``, the table, the cloud and its publish.
 
     :param timings: ``[(latency_ms, transport_ms, handoff_ms, decode_ms, engine_ms,
         output_ms), ...]``, one row per published frame
