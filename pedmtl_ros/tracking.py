@@ -139,6 +139,7 @@ class IoUTracker:
         :returns: ``[K]`` int32 track ids, in the order of ``boxes``
         """
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4).tolist()
+        z = [((x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1) for x1, y1, x2, y2 in boxes]
         for track in self.tracks:
             track.predict()
             track.missed += 1
@@ -149,14 +150,12 @@ class IoUTracker:
             if t in used or ids[d]:
                 continue
             used.add(t)
-            x1, y1, x2, y2 = boxes[d]
-            self.tracks[t].correct(((x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1))
+            self.tracks[t].correct(z[d])
             ids[d] = self.tracks[t].id
         self.tracks = [t for t in self.tracks if t.missed <= self.max_missed]
-        for d, (x1, y1, x2, y2) in enumerate(boxes):
+        for d in range(len(boxes)):
             if not ids[d]:
-                self.tracks.append(_Track(self.next_id, ((x1 + x2) / 2, (y1 + y2) / 2,
-                                                         x2 - x1, y2 - y1)))
+                self.tracks.append(_Track(self.next_id, z[d]))
                 ids[d] = self.next_id
                 self.next_id += 1
         return np.array(ids, dtype=np.int32)
