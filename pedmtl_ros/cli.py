@@ -266,7 +266,8 @@ def cmd_train(args):
                          steps_per_epoch=args.steps_per_epoch, val_samples=args.val_samples,
                          schedule=args.schedule, device=args.device,
                          lstm_hidden=_widths(args.lstm_hidden), lstm_kernel=args.lstm_kernel,
-                         intent_pool=args.intent_pool, cache_dir=args.cache or '')
+                         intent_pool=args.intent_pool, iou_weight=args.iou_loss,
+                         cache_dir=args.cache or '')
     result = train(args.root, args.out, config, init=args.init, resume=args.resume)
     print(f'best validation loss {result["best_val_loss"]:.4f} after {result["epochs_run"]} '
           f'epochs: {result["best"]}')
@@ -490,6 +491,8 @@ def build_parser():
     train.add_argument('--lstm-kernel', type=int, help='a fresh ConvLSTM head of this kernel')
     train.add_argument('--intent-pool', type=int,
                        help='a fresh ConvLSTM head on the tapped map pooled by this factor')
+    train.add_argument('--iou-loss', type=float, default=0.0,
+                       help="weight of a 1 - GIoU box loss beside Darknet's (0: Darknet's only)")
     train.add_argument('--device', default='cpu')
     train.add_argument('--cache', help='frame cache directory (~/.cache/pedmtl_ros)')
     train.set_defaults(func=cmd_train)

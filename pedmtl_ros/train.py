@@ -30,7 +30,7 @@ from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import (detection_samples, frame_step, FrameCache, split_videos,
                                     video_targets, window_samples)
 from pedmtl_ros.errors import InputError
-from pedmtl_ros.model.loss import intention_loss, region_loss
+from pedmtl_ros.model.loss import intention_loss, region_loss, RegionLossConfig
 from pedmtl_ros.model.multitask import MultitaskNet
 from pedmtl_ros.progress import Progress
 import torch
@@ -65,6 +65,8 @@ class TrainConfig:
     :param lstm_kernel: ConvLSTM kernel of a fresh head (``None``: as ``lstm_hidden``)
     :param intent_pool: the tapped-map pooling of a fresh head (``None``: as
         ``lstm_hidden``)
+    :param iou_weight: weight of the region loss's ``1 - GIoU`` box term
+        (:class:`~pedmtl_ros.model.loss.RegionLossConfig`; 0: Darknet's loss)
     :param device: ``cpu`` or ``cuda``
     :param cache_dir: where decoded frames are cached
     """
@@ -86,6 +88,7 @@ class TrainConfig:
     lstm_hidden: tuple = None
     lstm_kernel: int = None
     intent_pool: int = None
+    iou_weight: float = 0.0
     device: str = 'cpu'
     cache_dir: str = ''
 
@@ -103,6 +106,8 @@ class TrainConfig:
             object.__setattr__(self, 'lstm_hidden', tuple(int(h) for h in self.lstm_hidden))
         if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
             raise ValueError('epochs, batch_size and lr must be positive')
+        if not self.iou_weight >= 0:
+            raise ValueError(f'iou_weight must be >= 0, got {self.iou_weight}')
         frame_step(self.fps)
 
 
@@ -248,6 +253,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
         net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
     use_amp = device.type == 'cuda'
     anchors = model.detector.anchors
+    box_loss = RegionLossConfig(iou_scale=config.iou_weight)
 
     # --- tapped features of the frozen trunk, computed once (auxiliary) --------------------
     taps = {}
@@ -281,7 +287,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
                            for (v, f), fl in zip(batch, flips)]
                 parts = region_loss(net(x).float(),
                                     [{k: t.to(device) for k, t in tg.items()} for tg in targets],
-                                    anchors)
+                                    anchors, box_loss)
                 return parts['total'], {'det': parts['total'].item()}
             targets = [{k: t.to(device) for k, t in _targets(vids[v], f, False).items()}
                        for v, f, _, _ in batch]
@@ -298,7 +304,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
             raw, intent = net(clips)
             visible = [{k: t.to(device) for k, t in _targets(vids[v], f, False, True).items()}
                        for v, f, _, _ in batch]
-            det = region_loss(raw.float(), visible, anchors)['total']
+            det = region_loss(raw.float(), visible, anchors, box_loss)['total']
             aux, _ = intention_loss(intent.float(), targets, anchors)
             return det + config.intent_weight * aux, {'det': det.item(), 'intent': aux.item()}
 

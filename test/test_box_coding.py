@@ -2,8 +2,8 @@
 
 import math
 
-from pedmtl_ros.model.box_coding import (box_iou, decode_region, encode_targets, shared_slots,
-                                         split_region)
+from pedmtl_ros.model.box_coding import (box_iou, decode_region, encode_targets,
+                                         generalized_iou, shared_slots, split_region)
 import torch
 
 ANCHORS = ((1.0, 2.0), (3.0, 1.5))
@@ -55,6 +55,21 @@ def test_box_iou_known_values():
     a = torch.tensor([[0.0, 0.0, 2.0, 2.0]])
     b = torch.tensor([[1.0, 1.0, 3.0, 3.0], [0.0, 0.0, 2.0, 2.0], [5.0, 5.0, 6.0, 6.0]])
     torch.testing.assert_close(box_iou(a, b), torch.tensor([[1 / 7, 1.0, 0.0]]))
+
+
+def test_generalized_iou_known_values():
+    a = torch.tensor([[0.0, 0.0, 2.0, 2.0], [0.0, 0.0, 2.0, 2.0], [0.0, 0.0, 1.0, 1.0],
+                      [0.0, 0.0, 2.0, 2.0]])
+    b = torch.tensor([[0.0, 0.0, 2.0, 2.0], [1.0, 0.0, 3.0, 2.0], [2.0, 0.0, 3.0, 1.0],
+                      [1.0, 1.0, 3.0, 3.0]])
+    # equal; overlapping in a strip (hull = union); apart (hull 3, union 2); diagonal
+    # (IoU 1/7, hull 9, union 7)
+    expected = torch.tensor([1.0, 1 / 3, -1 / 3, 1 / 7 - 2 / 9])
+    torch.testing.assert_close(generalized_iou(a, b), expected)
+    # equal to IoU wherever the hull is the union, and unchanged by scaling each axis
+    torch.testing.assert_close(generalized_iou(a[:2], b[:2]), box_iou(a, b).diagonal()[:2])
+    scale = torch.tensor([640.0, 360.0, 640.0, 360.0])
+    torch.testing.assert_close(generalized_iou(a * scale, b * scale), expected)
 
 
 def test_shared_slots_marks_boxes_with_the_same_cell_and_anchor():

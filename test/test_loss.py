@@ -1,7 +1,8 @@
 """Region loss, masked intention loss and the gradient paths of both training modes."""
 
 from conftest import tiny_config
-from pedmtl_ros.model.loss import assign, intention_loss, region_loss
+from pedmtl_ros.model.box_coding import decode_region, generalized_iou
+from pedmtl_ros.model.loss import assign, intention_loss, region_loss, RegionLossConfig
 from pedmtl_ros.model.multitask import MultitaskNet
 import torch
 
@@ -63,7 +64,37 @@ def test_region_loss_falls_when_fitting_one_batch():
         optimizer.step()
         losses.append(parts['total'].item())
     assert losses[-1] < 0.2 * losses[0]
-    assert set(parts) == {'total', 'coord', 'obj', 'noobj', 'cls'}
+    assert set(parts) == {'total', 'coord', 'iou', 'obj', 'noobj', 'cls'}
+    assert parts['iou'].item() == 0.0  # Darknet's loss by default
+
+
+def test_region_loss_iou_term_is_one_minus_giou_of_responsible_predictions():
+    torch.manual_seed(0)
+    raw = torch.randn(2, 45, 8, 12)
+    config = RegionLossConfig(iou_scale=2.0)
+    parts = region_loss(raw, _targets(), ANCHORS, config)
+    match = assign(_targets(), (8, 12), ANCHORS)
+    boxes = decode_region(raw, ANCHORS, (1.0, 1.0))['boxes']  # [N, A, H, W, 4]
+    pred = boxes[match['image'], match['anchor'], match['row'], match['col']]
+    expected = 2.0 * (1.0 - generalized_iou(pred, match['box'])).sum() / 2
+    torch.testing.assert_close(parts['iou'], expected)
+    without = region_loss(raw, _targets(), ANCHORS)
+    torch.testing.assert_close(parts['total'] - without['total'], expected)
+
+
+def test_region_loss_iou_term_trains_the_boxes():
+    torch.manual_seed(0)
+    raw = torch.zeros(2, 45, 8, 12, requires_grad=True)
+    optimizer = torch.optim.Adam([raw], lr=0.05)
+    config = RegionLossConfig(iou_scale=1.0, coord_scale=0.0)
+    first = None
+    for _ in range(60):
+        parts = region_loss(raw, _targets(), ANCHORS, config)
+        optimizer.zero_grad()
+        parts['total'].backward()
+        optimizer.step()
+        first = parts['iou'].item() if first is None else first
+    assert parts['iou'].item() < 0.2 * first
 
 
 def test_region_loss_background_only_penalises_objectness():

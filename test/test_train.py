@@ -138,3 +138,5 @@ def test_train_config_validates():
         TrainConfig(mode='detector', schedule='step')
     with pytest.raises(ValueError, match='fps must divide'):
         TrainConfig(mode='detector', fps=7.0)
+    with pytest.raises(ValueError, match='iou_weight must be >= 0'):
+        TrainConfig(mode='detector', iou_weight=-1.0)

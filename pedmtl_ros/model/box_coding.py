@@ -70,6 +70,30 @@ def box_iou(a, b):
     return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(inter))
 
 
+def generalized_iou(a, b):
+    """
+    Compute the generalised IoU of paired boxes (Rezatofighi et al., CVPR 2019).
+
+    GIoU is IoU minus the share of the pair's enclosing box that neither box covers: 1 for
+    equal boxes, down to -1 for distant ones, and, unlike IoU, it still has a gradient when
+    the boxes do not overlap. Like IoU it does not change when the x and y axes are scaled, so
+    boxes normalised by the image size give the pixel value.
+
+    :param a: ``[M, 4]`` xyxy
+    :param b: ``[M, 4]`` xyxy, paired with ``a`` row by row
+    :returns: ``[M]``
+    """
+    lt = torch.maximum(a[:, :2], b[:, :2])
+    rb = torch.minimum(a[:, 2:], b[:, 2:])
+    inter = (rb - lt).clamp(min=0).prod(dim=-1)
+    area_a = (a[:, 2:] - a[:, :2]).clamp(min=0).prod(dim=-1)
+    area_b = (b[:, 2:] - b[:, :2]).clamp(min=0).prod(dim=-1)
+    union = (area_a + area_b - inter).clamp(min=1e-12)
+    hull = (torch.maximum(a[:, 2:], b[:, 2:]) - torch.minimum(a[:, :2], b[:, :2])).prod(dim=-1)
+    hull = hull.clamp(min=1e-12)
+    return inter / union - (hull - union) / hull
+
+
 def encode_targets(boxes, grid, anchors):
     """
     Find each ground-truth box's responsible cell and anchor, and its regression targets.

@@ -10,7 +10,8 @@ intention loss supervises exactly the ``(i, j, k)`` that association reads at in
 
 from dataclasses import dataclass
 
-from pedmtl_ros.model.box_coding import box_iou, decode_region, encode_targets, split_region
+from pedmtl_ros.model.box_coding import (box_iou, decode_region, encode_targets,
+                                         generalized_iou, split_region)
 import torch
 import torch.nn.functional as F
 
@@ -27,6 +28,9 @@ class RegionLossConfig:
     :param thresh: predictions with IoU above this with any object are not penalised as
         background
     :param rescore: train objectness towards the IoU of the prediction (else towards 1)
+    :param iou_scale: weight of ``1 - GIoU`` between each responsible prediction and its
+        box, a box error that does not shrink with the box as the squared offsets in grid
+        cells do (0: Darknet's loss)
     """
 
     object_scale: float = 5.0
@@ -35,6 +39,7 @@ class RegionLossConfig:
     coord_scale: float = 1.0
     thresh: float = 0.6
     rescore: bool = True
+    iou_scale: float = 0.0
 
 
 def assign(targets, grid, anchors):
@@ -72,8 +77,9 @@ def region_loss(raw, targets, anchors, config=RegionLossConfig()):
     :param targets: one dict per image (see the module docstring)
     :param anchors: ``A`` pairs ``(w, h)`` in grid cells
     :param config: a :class:`RegionLossConfig`
-    :returns: a dict of scalars ``total``, ``coord``, ``obj``, ``noobj``, ``cls``, each summed
-        over the batch and divided by ``N``
+    :returns: a dict of scalars ``total``, ``coord``, ``iou``, ``obj``, ``noobj``, ``cls``,
+        each summed over the batch and divided by ``N`` (``iou`` is 0 when
+        ``config.iou_scale`` is)
     """
     out = split_region(raw, len(anchors))  # [N, A, 5+C, H, W]
     n, a, _, h, w = out.shape
@@ -87,7 +93,7 @@ def region_loss(raw, targets, anchors, config=RegionLossConfig()):
                 iou = box_iou(pred_boxes[index].reshape(-1, 4), target['boxes'])
                 background[index] &= (iou.max(dim=1).values <= config.thresh).view(a, h, w)
     zero = raw.sum() * 0.0
-    coord = obj = cls = zero
+    coord = giou = obj = cls = zero
     match = assign(targets, (h, w), anchors)
     if match is not None:
         b, k, i, j = match['image'], match['anchor'], match['row'], match['col']
@@ -97,6 +103,9 @@ def region_loss(raw, targets, anchors, config=RegionLossConfig()):
         weight = config.coord_scale * (2.0 - size)
         coord = (weight[:, None] * ((torch.sigmoid(cell[:, :2]) - match['txy']) ** 2 +
                                     (cell[:, 2:4] - match['twh']) ** 2)).sum()
+        if config.iou_scale:
+            giou = config.iou_scale * (1.0 - generalized_iou(pred_boxes[b, k, i, j],
+                                                             match['box'])).sum()
         if config.rescore:
             goal = box_iou(pred_boxes[b, k, i, j], match['box']).diagonal().detach()
         else:
@@ -104,9 +113,10 @@ def region_loss(raw, targets, anchors, config=RegionLossConfig()):
         obj = config.object_scale * ((objectness[b, k, i, j] - goal) ** 2).sum()
         cls = config.class_scale * F.cross_entropy(cell[:, 5:], match['label'], reduction='sum')
     noobj = config.noobject_scale * (objectness[background] ** 2).sum()
-    total = coord + obj + noobj + cls
+    total = coord + giou + obj + noobj + cls
     return {key: value / n for key, value in
-            (('total', total), ('coord', coord), ('obj', obj), ('noobj', noobj), ('cls', cls))}
+            (('total', total), ('coord', coord), ('iou', giou), ('obj', obj), ('noobj', noobj),
+             ('cls', cls))}
 
 
 def intention_loss(intent_logits, targets, anchors):
