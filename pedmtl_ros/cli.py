@@ -295,7 +295,7 @@ def _widths(text):
 
 def cmd_eval(args):
     """
-    Run ``pedmtl eval``: intention and detection metrics on the test split.
+    Run ``pedmtl eval``: intention and detection metrics on the test (or validation) split.
 
     ``--layer 17..20`` with a ``--checkpoint`` holding ``{layer}`` evaluates one checkpoint per
     tapped layer, the paper's Table 2.
@@ -310,8 +310,9 @@ def cmd_eval(args):
     results = []
     for layer in layers:
         checkpoint = args.checkpoint.format(layer=layer) if args.checkpoint else None
-        result = evaluate(args.root, checkpoint, batch=args.batch, device=args.device,
-                          cache_dir=args.cache, progress=not args.json)
+        result = evaluate(args.root, checkpoint, split=args.split, batch=args.batch,
+                          device=args.device, cache_dir=args.cache, nms_threshold=args.nms,
+                          progress=not args.json)
         if layer is not None and result['tap_layer'] != layer:
             raise ValueError(f'{checkpoint} taps conv {result["tap_layer"]}, not {layer}')
         if args.out:
@@ -502,6 +503,10 @@ def build_parser():
     evaluation.add_argument('--checkpoint', help='default: the shipped demo weights; may hold '
                                                  '{layer} for a --layer range')
     evaluation.add_argument('--layer', help='N or A..B (e.g. 17..20: Table 2 of the paper)')
+    evaluation.add_argument('--split', default='test', choices=('test', 'val'),
+                            help='test (the protocol), or val to choose between runs (test)')
+    evaluation.add_argument('--nms', type=float, default=0.45,
+                            help='NMS IoU threshold of the detections scored for AP (0.45)')
     evaluation.add_argument('--json', action='store_true', help='print JSON')
     evaluation.add_argument('--out', help='write roc.png and eval.json here')
     evaluation.add_argument('--batch', type=int, default=8)

@@ -56,7 +56,7 @@ def parse_layers(text):
 
 @torch.no_grad()
 def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_dir=None,
-             conf_threshold=0.01, progress=True):
+             conf_threshold=0.01, nms_threshold=0.45, progress=True):
     """
     Evaluate a checkpoint.
 
@@ -67,6 +67,8 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     :param device: ``cpu`` or ``cuda``
     :param cache_dir: the frame cache (default ``~/.cache/pedmtl_ros``)
     :param conf_threshold: the lowest detection score kept for AP
+    :param nms_threshold: the NMS IoU threshold of the detections scored for AP (as the
+        node's ``nms_threshold``)
     :param progress: draw progress bars
     :returns: a JSON-ready dict: ``accuracy``, ``f1``, ``auc``, ``balanced_accuracy``,
         ``trivial_accuracy``, ``trivial_f1`` (the all-peds row), ``rows`` (each row's
@@ -116,7 +118,8 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
                 if gt is None:
                     continue
                 found = detections_from_raw(raw[b:b + 1], model.detector,
-                                            (video.height, video.width), conf_threshold, 0.45)
+                                            (video.height, video.width), conf_threshold,
+                                            nms_threshold)
                 gt_px = gt * np.array([video.width, video.height] * 2)
                 hidden = video.hidden[frame]
                 ignored += int(hidden.sum())
@@ -152,7 +155,8 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
                 probs[(vi, f)] = pf  # [A, H, W]
     if bar:
         bar.close()
-    result = {'checkpoint': str(path), 'split': split, 'fps': fps, 'seq_len': seq,
+    result = {'checkpoint': str(path), 'split': split, 'nms_threshold': nms_threshold,
+              'fps': fps, 'seq_len': seq,
               'tap_layer': model.config.tap_layer, 'model': model.config.name,
               'association': 'ground-truth box -> its responsible (i, j, k) (oracle tracking)',
               'rows': {}}
@@ -209,8 +213,9 @@ def format_result(result):
                      f'{m["recall_not_cross"]:>7.3f}{m["trivial_accuracy"]:>18.3f}'
                      f'{m["trivial_f1"]:>7.3f}')
     if result.get('map50'):  # the sequential baseline detects nothing of its own
-        lines.append('detection AP@0.5: ' + ', '.join(f'{k} {v:.3f}'
-                                                      for k, v in result['map50'].items()))
+        nms = result.get('nms_threshold')
+        lines.append(f'detection AP@0.5{f" (NMS {nms:g})" if nms is not None else ""}: ' +
+                     ', '.join(f'{k} {v:.3f}' for k, v in result['map50'].items()))
     if result.get('pedestrian_ap50_by_height'):
         lines.append('pedestrian AP@0.5 by box height: ' + ', '.join(
             f'{name} {m["ap50"]:.3f} ({m["boxes"]} boxes)'

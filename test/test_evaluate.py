@@ -29,13 +29,19 @@ def setup(tmp_path_factory):
     return root, checkpoints, base / 'cache'
 
 
+def _window_labels(root, split):
+    """List the label of every protocol window of a split (start every 1 or 7 samples)."""
+    tracks = pie.PieDataset(root).intention_tracks(split)
+    step, seq, stride = frame_step(10.0), 4, {'test': 1, 'val': 7}[split]
+    return [t.label for t in tracks
+            for _ in [f for f in t.frames.tolist() if f % step == 0][seq - 1::stride]]
+
+
 def test_evaluate_trivial_baseline_is_positive_rate(setup):
     root, checkpoints, cache = setup
     result = evaluate(root, checkpoints[4], cache_dir=cache, progress=False)
-    tracks = pie.PieDataset(root).intention_tracks('test')
-    step, seq = frame_step(10.0), 4
-    labels = [t.label for t in tracks
-              for _ in [f for f in t.frames.tolist() if f % step == 0][seq - 1:]]
+    step = frame_step(10.0)
+    labels = _window_labels(root, 'test')
     row = result['rows']['all peds']
     assert row['count'] == len(labels) > 0
     assert result['trivial_accuracy'] == pytest.approx(sum(labels) / len(labels))
@@ -74,6 +80,29 @@ def test_eval_cli_json_and_layer_sweep(setup, capsys, tmp_path):
     code = main(['eval', str(root), '--checkpoint', str(checkpoints[4]), '--layer', '5',
                  '--cache', str(cache)])
     assert code == 2 and 'taps conv 4, not 5' in capsys.readouterr().err
+
+
+def test_eval_cli_split_val_scores_the_validation_videos(setup, capsys):
+    root, checkpoints, cache = setup
+    code = main(['eval', str(root), '--checkpoint', str(checkpoints[4]), '--split', 'val',
+                 '--json', '--cache', str(cache)])
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    labels = _window_labels(root, 'val')
+    assert data['split'] == 'val'
+    assert data['rows']['all peds']['count'] == len(labels) > 0
+    assert labels != _window_labels(root, 'test')
+
+
+def test_eval_cli_nms_threshold_is_recorded_and_checked(setup, capsys):
+    root, checkpoints, cache = setup
+    args = ['eval', str(root), '--checkpoint', str(checkpoints[4]), '--cache', str(cache)]
+    assert main(args + ['--nms', '0.6']) == 0
+    assert 'detection AP@0.5 (NMS 0.6): pedestrian' in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exited:
+        main(args + ['--nms', '1.5'])
+    assert exited.value.code == 2
+    assert '--nms must lie in [0, 1], got 1.5' in capsys.readouterr().err
 
 
 def test_parse_layers():
