@@ -3,7 +3,8 @@
 import math
 
 from pedmtl_ros.model.box_coding import (box_iou, decode_region, encode_targets,
-                                         generalized_iou, shared_slots, split_region)
+                                         generalized_iou, paired_iou, shared_slots,
+                                         split_region)
 import torch
 
 ANCHORS = ((1.0, 2.0), (3.0, 1.5))
@@ -57,7 +58,7 @@ def test_box_iou_known_values():
     torch.testing.assert_close(box_iou(a, b), torch.tensor([[1 / 7, 1.0, 0.0]]))
 
 
-def test_generalized_iou_known_values():
+def test_paired_and_generalized_iou_known_values():
     a = torch.tensor([[0.0, 0.0, 2.0, 2.0], [0.0, 0.0, 2.0, 2.0], [0.0, 0.0, 1.0, 1.0],
                       [0.0, 0.0, 2.0, 2.0]])
     b = torch.tensor([[0.0, 0.0, 2.0, 2.0], [1.0, 0.0, 3.0, 2.0], [2.0, 0.0, 3.0, 1.0],
@@ -66,8 +67,10 @@ def test_generalized_iou_known_values():
     # (IoU 1/7, hull 9, union 7)
     expected = torch.tensor([1.0, 1 / 3, -1 / 3, 1 / 7 - 2 / 9])
     torch.testing.assert_close(generalized_iou(a, b), expected)
-    # equal to IoU wherever the hull is the union, and unchanged by scaling each axis
-    torch.testing.assert_close(generalized_iou(a[:2], b[:2]), box_iou(a, b).diagonal()[:2])
+    # paired IoU is box_iou's diagonal; GIoU equals it wherever the hull is the union; both
+    # are unchanged by scaling each axis
+    torch.testing.assert_close(paired_iou(a, b), box_iou(a, b).diagonal())
+    torch.testing.assert_close(generalized_iou(a[:2], b[:2]), paired_iou(a[:2], b[:2]))
     scale = torch.tensor([640.0, 360.0, 640.0, 360.0])
     torch.testing.assert_close(generalized_iou(a * scale, b * scale), expected)
 

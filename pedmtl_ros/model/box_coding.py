@@ -70,6 +70,34 @@ def box_iou(a, b):
     return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(inter))
 
 
+def _paired_overlap(a, b):
+    """
+    Compute the intersection and union areas of paired boxes.
+
+    :param a: ``[M, 4]`` xyxy
+    :param b: ``[M, 4]`` xyxy, paired with ``a`` row by row
+    :returns: ``(inter, union)``, each ``[M]`` (the union at least 1e-12)
+    """
+    lt = torch.maximum(a[:, :2], b[:, :2])
+    rb = torch.minimum(a[:, 2:], b[:, 2:])
+    inter = (rb - lt).clamp(min=0).prod(dim=-1)
+    area_a = (a[:, 2:] - a[:, :2]).clamp(min=0).prod(dim=-1)
+    area_b = (b[:, 2:] - b[:, :2]).clamp(min=0).prod(dim=-1)
+    return inter, (area_a + area_b - inter).clamp(min=1e-12)
+
+
+def paired_iou(a, b):
+    """
+    Compute the IoU of paired boxes (the diagonal of :func:`box_iou`, without the rest).
+
+    :param a: ``[M, 4]`` xyxy
+    :param b: ``[M, 4]`` xyxy, paired with ``a`` row by row
+    :returns: ``[M]``
+    """
+    inter, union = _paired_overlap(a, b)
+    return inter / union
+
+
 def generalized_iou(a, b):
     """
     Compute the generalised IoU of paired boxes (Rezatofighi et al., CVPR 2019).
@@ -83,12 +111,7 @@ def generalized_iou(a, b):
     :param b: ``[M, 4]`` xyxy, paired with ``a`` row by row
     :returns: ``[M]``
     """
-    lt = torch.maximum(a[:, :2], b[:, :2])
-    rb = torch.minimum(a[:, 2:], b[:, 2:])
-    inter = (rb - lt).clamp(min=0).prod(dim=-1)
-    area_a = (a[:, 2:] - a[:, :2]).clamp(min=0).prod(dim=-1)
-    area_b = (b[:, 2:] - b[:, :2]).clamp(min=0).prod(dim=-1)
-    union = (area_a + area_b - inter).clamp(min=1e-12)
+    inter, union = _paired_overlap(a, b)
     hull = (torch.maximum(a[:, 2:], b[:, 2:]) - torch.minimum(a[:, :2], b[:, :2])).prod(dim=-1)
     hull = hull.clamp(min=1e-12)
     return inter / union - (hull - union) / hull

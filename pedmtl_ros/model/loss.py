@@ -11,7 +11,7 @@ intention loss supervises exactly the ``(i, j, k)`` that association reads at in
 from dataclasses import dataclass
 
 from pedmtl_ros.model.box_coding import (box_iou, decode_region, encode_targets,
-                                         generalized_iou, split_region)
+                                         generalized_iou, paired_iou, split_region)
 import torch
 import torch.nn.functional as F
 
@@ -107,7 +107,7 @@ def region_loss(raw, targets, anchors, config=RegionLossConfig()):
             giou = config.iou_scale * (1.0 - generalized_iou(pred_boxes[b, k, i, j],
                                                              match['box'])).sum()
         if config.rescore:
-            goal = box_iou(pred_boxes[b, k, i, j], match['box']).diagonal().detach()
+            goal = paired_iou(pred_boxes[b, k, i, j], match['box']).detach()
         else:
             goal = torch.ones_like(size)
         obj = config.object_scale * ((objectness[b, k, i, j] - goal) ** 2).sum()
