@@ -3,6 +3,9 @@
 import json
 import math
 import os
+from pathlib import Path
+import subprocess
+import sys
 
 from conftest import tiny_config
 import cv2
@@ -10,10 +13,13 @@ import numpy as np
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.data.bags import write_frames_bag
 from pedmtl_ros.model.multitask import MultitaskNet
+from pedmtl_ros.ros.demo import node_environment
 from pedmtl_ros.ros.soak import (latency_drift, per_second, plot_soak, rss_growth, rss_mb,
-                                 run_soak, summarize)
+                                 summarize)
 import pytest
 import torch
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_rss_growth_ignores_warmup_and_compares_tenths():
@@ -70,8 +76,7 @@ def test_plot_soak_writes_two_panels(tmp_path):
     assert image.shape[0] == 840 and image.shape[1] == 640
 
 
-def test_run_soak_streams_through_the_node(tmp_path, monkeypatch):
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(30 + os.getpid() % 10))
+def test_run_soak_streams_through_the_node(tmp_path):
     frames = [np.random.default_rng(i).integers(0, 256, (96, 160, 3), dtype=np.uint8)
               for i in range(6)]
     bag = tmp_path / 'bag'
@@ -79,16 +84,25 @@ def test_run_soak_streams_through_the_node(tmp_path, monkeypatch):
     torch.manual_seed(0)
     checkpoint = tmp_path / 'tiny.safetensors'
     save_checkpoint(checkpoint, MultitaskNet(tiny_config()), fps=10.0)
-    summary = run_soak(bag, tmp_path / 'out', seconds=6.0, rate_hz=30.0, warmup_s=1.0,
-                       checkpoint=checkpoint, log=lambda _: None, annotated=True)
+    # raw images: both the soak and the node run under the shipped Fast DDS profile, as the
+    # demo's node does (under Fast DDS's defaults, one day, 8 to 20 of the 60 clouds came
+    # back, in five runs); in a process of its own, because Fast DDS reads the profile once,
+    # at the first participant of a process
+    env = {**node_environment(os.environ), 'ROS_DOMAIN_ID': str(30 + os.getpid() % 10)}
+    out = tmp_path / 'out'
+    done = subprocess.run(
+        [sys.executable, '-m', 'pedmtl_ros.cli', 'soak', str(bag), '--seconds', '6',
+         '--rate', '30', '--warmup', '1', '--checkpoint', str(checkpoint), '--out', str(out),
+         '--annotated'], env=env, cwd=REPO, capture_output=True, text=True, timeout=180)
+    record = json.loads((out / 'soak.json').read_text())
+    summary = record['summary']
+    assert done.returncode == (0 if summary['passed'] else 1), done.stdout + done.stderr
     assert summary['node_exit_code'] == 0 and summary['node_alive_at_end']
     assert summary['images_sent'] == pytest.approx(180, abs=3)
     assert summary['clouds_received'] > 30  # sampled at 10 fps for 6 s
     # the viewer's subscription makes the node annotate and publish its frames too
     assert summary['annotated_images_received'] > 20
     assert 0 < summary['node_engine_ms_p50'] <= summary['node_latency_ms_p50']
-    record = json.loads((tmp_path / 'out' / 'soak.json').read_text())
-    assert record['summary']['images_sent'] == summary['images_sent']
     assert len(record['per_second']['rss_mb']) == 6
     assert all(v > 50 for v in record['per_second']['rss_mb'])
-    assert (tmp_path / 'out' / 'soak.png').is_file()
+    assert (out / 'soak.png').is_file()
