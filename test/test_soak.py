@@ -94,6 +94,7 @@ def test_run_soak_streams_through_the_node(tmp_path):
         [sys.executable, '-m', 'pedmtl_ros.cli', 'soak', str(bag), '--seconds', '6',
          '--rate', '30', '--warmup', '1', '--checkpoint', str(checkpoint), '--out', str(out),
          '--annotated'], env=env, cwd=REPO, capture_output=True, text=True, timeout=180)
+    assert (out / 'soak.json').is_file(), done.stdout + done.stderr
     record = json.loads((out / 'soak.json').read_text())
     summary = record['summary']
     assert done.returncode == (0 if summary['passed'] else 1), done.stdout + done.stderr
