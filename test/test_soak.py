@@ -3,9 +3,7 @@
 import json
 import math
 import os
-from pathlib import Path
 import subprocess
-import sys
 
 from conftest import tiny_config
 import cv2
@@ -17,9 +15,10 @@ from pedmtl_ros.ros.demo import node_environment
 from pedmtl_ros.ros.soak import (latency_drift, per_second, plot_soak, rss_growth, rss_mb,
                                  summarize)
 import pytest
+from ros_harness import INSTALL, ros_env
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
+PEDMTL = INSTALL / 'lib' / 'pedmtl_ros' / 'pedmtl'
 
 
 def test_rss_growth_ignores_warmup_and_compares_tenths():
@@ -88,12 +87,12 @@ def test_run_soak_streams_through_the_node(tmp_path):
     # demo's node does (under Fast DDS's defaults, one day, 8 to 20 of the 60 clouds came
     # back, in five runs); in a process of its own, because Fast DDS reads the profile once,
     # at the first participant of a process
-    env = {**node_environment(os.environ), 'ROS_DOMAIN_ID': str(30 + os.getpid() % 10)}
     out = tmp_path / 'out'
     done = subprocess.run(
-        [sys.executable, '-m', 'pedmtl_ros.cli', 'soak', str(bag), '--seconds', '6',
-         '--rate', '30', '--warmup', '1', '--checkpoint', str(checkpoint), '--out', str(out),
-         '--annotated'], env=env, cwd=REPO, capture_output=True, text=True, timeout=180)
+        [str(PEDMTL), 'soak', str(bag), '--seconds', '6', '--rate', '30', '--warmup', '1',
+         '--checkpoint', str(checkpoint), '--out', str(out), '--annotated'],
+        env=node_environment(ros_env(30 + os.getpid() % 10)), capture_output=True, text=True,
+        timeout=180)
     assert (out / 'soak.json').is_file(), done.stdout + done.stderr
     record = json.loads((out / 'soak.json').read_text())
     summary = record['summary']
