@@ -63,6 +63,31 @@ def test_summarize_flags_memory_growth():
     assert summary['output_fraction'] == pytest.approx(100 / 600)
 
 
+def test_summarize_judges_drift_with_the_machine_speed_taken_out():
+    samples = {'t': list(range(30)), 'rss_mb': [100.0] * 30, 'sent': [0] * 30}
+    arrivals = np.linspace(0, 29.9, 300)
+    seconds = np.arange(30.0)
+
+    def judge(latencies, processing_ms):
+        processing = {'t': list(seconds), 'ms': list(processing_ms)}
+        return summarize(samples, arrivals, latencies, 900, 30, 30.0, 0.0, {}, processing)
+
+    # the machine slows down: every frame's work and its latency double together
+    slower = judge(np.where(arrivals < 15, 60.0, 120.0), np.where(seconds < 15, 40.0, 80.0))
+    assert slower['latency_drift'] == pytest.approx(2.0)
+    assert slower['processing_drift'] == pytest.approx(2.0)
+    assert slower['queue_drift'] == pytest.approx(1.0) and slower['latency_ok']
+    # a queue: the latency grows while each frame's work stays the same
+    queue = judge(60.0 + 4.0 * arrivals, np.full(30, 40.0))
+    assert queue['processing_drift'] == 1.0
+    assert queue['queue_drift'] == queue['latency_drift'] > 1.2 and not queue['latency_ok']
+    # without the node's processing times the raw drift is judged
+    bare = summarize(samples, arrivals, 60.0 + 4.0 * arrivals, 900, 30, 30.0, 0.0, {},
+                     {'t': list(seconds), 'ms': [math.nan] * 30})
+    assert math.isnan(bare['processing_drift'])
+    assert bare['queue_drift'] == bare['latency_drift'] and not bare['latency_ok']
+
+
 def test_rss_mb_reads_this_process():
     assert rss_mb(os.getpid()) > 1.0
     assert math.isnan(rss_mb(2 ** 22 + 12345))  # above pid_max: no such process

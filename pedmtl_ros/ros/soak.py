@@ -8,8 +8,11 @@ pipeline latency of each cloud (its arrival time minus its image stamp). At the 
 three bars and writes ``soak.json`` and ``soak.png``:
 
 - memory: the resident set after warm-up grows by less than 5%;
-- latency: the p95 of the last third of the run is within 1.2x that of the first third
-  (after warm-up), i.e. no queue builds up;
+- latency: no queue builds up. The p95 of the last third of the run (after warm-up), over
+  that of the first third, divided by the same ratio of the node's own per-frame processing
+  time (from ``/diagnostics``), is at most 1.2. A queue raises the latency while each frame's
+  work stays the same; a machine that slows down raises both, and is reported
+  (``latency_drift``, ``processing_drift``) but not judged;
 - the node is still running and exits 0 on SIGTERM.
 """
 
@@ -166,6 +169,7 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     executor = rclpy.executors.SingleThreadedExecutor(context=context)
     executor.add_node(node)
     arrivals, latencies, diagnostics = [], [], {}
+    processing = {'t': [], 'ms': []}
     start = [math.inf]
 
     def on_intent(msg):
@@ -177,6 +181,8 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
         for status in msg.status:
             if status.name.startswith('pedmtl_ros'):
                 diagnostics.update({kv.key: kv.value for kv in status.values})
+                processing['t'].append(time.monotonic() - start[0])
+                processing['ms'].append(float(diagnostics.get('processing_ms', 'nan')))
 
     node.create_subscription(PointCloud2, '/pedestrians/intent', on_intent,
                              QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
@@ -224,7 +230,7 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
         node.destroy_node()
         rclpy.shutdown(context=context)
     summary = summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s,
-                        diagnostics)
+                        diagnostics, processing)
     summary.update(node_alive_at_end=alive, node_exit_code=process.returncode)
     if annotated:
         summary['annotated_images_received'] = viewed[0]
@@ -240,7 +246,8 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     return summary
 
 
-def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, diagnostics):
+def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, diagnostics,
+              processing=None):
     """
     Judge a soak.
 
@@ -252,14 +259,25 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
     :param rate_hz: the image rate
     :param warmup_s: seconds not judged
     :param diagnostics: the node's last diagnostics ``{key: value}``
+    :param processing: ``{'t', 'ms'}`` lists: each diagnostics message's arrival (seconds
+        since the start) and the node's processing time of its last frame (engine and output)
     :returns: a JSON-ready dict with the figures, the node's own timings of its last frames
         (``node_latency_ms_p50`` ... ``node_overhead_ms_p50`` and the overhead's parts
         ``node_transport_ms_p50`` ... ``node_output_ms_p50``, from its diagnostics) and
-        ``rss_ok`` / ``latency_ok``
+        ``rss_ok`` / ``latency_ok``; ``latency_ok`` judges ``queue_drift``, which falls back to
+        ``latency_drift`` when the node's processing times are too few to split into thirds
     :raises ValueError: when the run is too short to judge
     """
     baseline, final, growth = rss_growth(samples['t'], samples['rss_mb'], warmup_s)
     first, last, ratio = latency_drift(arrivals, latencies, warmup_s)
+    work = None
+    if processing:
+        times, ms = np.asarray(processing['t'], float), np.asarray(processing['ms'], float)
+        try:
+            work = latency_drift(times[np.isfinite(ms)], ms[np.isfinite(ms)], warmup_s)
+        except ValueError:
+            work = None
+    drift = ratio / work[2] if work else ratio  # the machine's speed taken out
     received = int(diagnostics.get('received', 0) or 0)
     dropped = int(diagnostics.get('dropped', 0) or 0)
     # the node's own view of its last frames: publish time minus stamp, and its engine share
@@ -280,8 +298,12 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
         'latency_ms_p95': float(np.percentile(latencies, 95)),
         'latency_p95_first_third_ms': first, 'latency_p95_last_third_ms': last,
         'latency_drift': ratio,
+        'processing_ms_first_third': work[0] if work else math.nan,
+        'processing_ms_last_third': work[1] if work else math.nan,
+        'processing_drift': work[2] if work else math.nan,
+        'queue_drift': drift,
         **node_timing,
-        'rss_ok': growth < RSS_GROWTH_BAR, 'latency_ok': ratio <= DRIFT_BAR}
+        'rss_ok': growth < RSS_GROWTH_BAR, 'latency_ok': drift <= DRIFT_BAR}
 
 
 def plot_soak(path, times, rss, p95):
