@@ -429,6 +429,24 @@ def test_detector_node_reports_incompatible_qos_once(run):
     assert process.poll() is None
 
 
+def test_detector_node_warns_once_about_large_raw_input_under_fastdds_defaults(run):
+    import rclpy
+    if rclpy.get_rmw_implementation_identifier() != 'rmw_fastrtps_cpp':
+        pytest.skip('the warning is about Fast DDS')
+    process, harness, log = run()
+    if 'FASTRTPS_DEFAULT_PROFILES_FILE' in os.environ:
+        pytest.skip('a Fast DDS profile is set: the warning does not apply')
+    assert 'frames are' not in log.read_text()  # the small priming frames: no warning
+    big = (360, 640)  # 675 KiB of bgr8, above the 512 KiB default segment
+    for index, stamp in enumerate([900.0, 900.1]):
+        count = len(harness.clouds)
+        harness.image_pub.publish(rgb_to_image(_image(index, big), make_header(stamp, 'camera')))
+        assert harness.wait_for(lambda: len(harness.clouds) > count, 30), log.read_text()
+    text = log.read_text()
+    assert text.count('/camera/image_raw frames are 675 KiB') == 1, text
+    assert process.poll() is None
+
+
 def test_detector_node_keeps_checkpoint_replaced_while_running(run, checkpoint, tmp_path):
     import shutil
     copy = tmp_path / 'replaced.safetensors'
@@ -503,6 +521,16 @@ def test_large_image_warning_only_for_fastdds_defaults_and_big_frames():
     assert large_image_warning(raw, 'rmw_cyclonedds_cpp', {}) is None
     for name in ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE'):
         assert large_image_warning(raw, 'rmw_fastrtps_cpp', {name: '/my.xml'}) is None
+
+
+def test_large_image_warning_for_input_names_the_camera_topic_and_its_driver():
+    raw = 640 * 360 * 3
+    text = large_image_warning(raw, 'rmw_fastrtps_cpp', {}, '/camera/image_raw')
+    assert text.startswith('/camera/image_raw frames are 675 KiB')
+    assert 'driver' in text and 'fastdds_large_images.xml' in text and '\n' not in text
+    assert large_image_warning(160 * 96 * 3, 'rmw_fastrtps_cpp', {}, '/camera/image_raw') is None
+    assert large_image_warning(raw, 'rmw_fastrtps_cpp', {'FASTRTPS_DEFAULT_PROFILES_FILE': 'p'},
+                               '/camera/image_raw') is None
 
 
 def test_large_images_profile_grows_the_shared_memory_segment():

@@ -108,10 +108,11 @@ def test_run_soak_streams_through_the_node(tmp_path):
     torch.manual_seed(0)
     checkpoint = tmp_path / 'tiny.safetensors'
     save_checkpoint(checkpoint, MultitaskNet(tiny_config()), fps=10.0)
-    # raw images: both the soak and the node run under the shipped Fast DDS profile, as the
-    # demo's node does (under Fast DDS's defaults, one day, 8 to 20 of the 60 clouds came
-    # back, in five runs); in a process of its own, because Fast DDS reads the profile once,
-    # at the first participant of a process
+    # raw images, resized to 640x360 in the bag (675 KiB): both the soak and the node run
+    # under the shipped Fast DDS profile, as the demo's node does. Under Fast DDS's defaults
+    # the soak's own 512 KiB segment loses about half of them before any subscriber (one day
+    # 8 to 20 of the 60 clouds came back, in five runs). In a process of its own, because
+    # Fast DDS reads the profile once, at the first participant of a process
     out = tmp_path / 'out'
     done = subprocess.run(
         [str(PEDMTL), 'soak', str(bag), '--seconds', '6', '--rate', '30', '--warmup', '1',

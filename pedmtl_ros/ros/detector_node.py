@@ -223,6 +223,7 @@ class DetectorNode(Node):
         self._timings_lock = threading.Lock()  # the worker appends, the timer reads
         self._warned = {}
         self._large_images_checked = False
+        self._large_input_checked = False
         input_qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=INPUT_DEPTH,
             reliability=(ReliabilityPolicy.RELIABLE if p['reliability'] == 'reliable'
@@ -374,6 +375,13 @@ class DetectorNode(Node):
             self.stats['bad'] += 1
             self.warn('input', f'bad image skipped: {exc}')
             return
+        if (isinstance(msg, Image) and len(msg.data) > FASTDDS_DEFAULT_SEGMENT and
+                not self._large_input_checked):
+            self._large_input_checked = True  # the first large frame: reported once
+            text = large_image_warning(len(msg.data), rclpy.get_rmw_implementation_identifier(),
+                                       os.environ, self.input_topic)
+            if text:
+                self.get_logger().warning(text)
         stamp = conversions.stamp_to_seconds(msg.header.stamp)
         decision, reason = self.sampler.decide(stamp, rgb.shape[:2])
         if decision == SKIP:
@@ -403,7 +411,7 @@ class DetectorNode(Node):
         self.stats['processed'] += 1
         if self.image_pub.get_subscription_count():
             image = conversions.rgb_to_image(annotate(rgb, table), msg.header)
-            if not self._large_images_checked:
+            if len(image.data) > FASTDDS_DEFAULT_SEGMENT and not self._large_images_checked:
                 self._large_images_checked = True
                 text = large_image_warning(len(image.data),
                                            rclpy.get_rmw_implementation_identifier(), os.environ)
@@ -505,27 +513,42 @@ def timing_summary(timings):
     return summary
 
 
-def large_image_warning(nbytes, rmw, environ):
+def large_image_warning(nbytes, rmw, environ, input_topic=None):
     """
-    Explain why raw annotated images can stall ``/pedestrians/intent`` under Fast DDS defaults.
+    Explain what raw images larger than Fast DDS's default shared-memory segment cost.
 
-    A message larger than the publishing participant's shared-memory segment fills it while a
-    viewer holds the message's fragments; the node's other samples, the intent clouds among
-    them, are then dropped and resent late by the reliable protocol (measured: stalls of
-    0.5-1 s for a planner in another process).
+    Fast DDS keeps a sample in its publisher's shared-memory segment, 512 KiB by default.
 
-    :param nbytes: the annotated image's data size
+    - Annotated output (``input_topic`` ``None``): while a viewer holds a larger frame's
+      fragments the node's segment fills, and its other samples, the intent clouds among
+      them, are dropped and resent late by the reliable protocol (measured: stalls of
+      0.5-1 s for a planner in another process).
+    - Camera input (``input_topic`` given): a driver publishing larger frames under the
+      defaults loses many before any subscriber sees them (measured at 30 Hz: 81, 100 and
+      138 of 180 raw frames of 675-720 KiB reached a plain listener; all 180 with the shipped
+      profile in the driver's process). The node's own profile cannot help: the segment is
+      the driver's.
+
+    :param nbytes: the image's data size
     :param rmw: the RMW implementation's identifier
     :param environ: the process environment (a profile file there means DDS is configured)
+    :param input_topic: the camera topic, for a warning about input images
     :returns: one line, or ``None`` when it does not apply
     """
     if rmw != 'rmw_fastrtps_cpp' or nbytes <= FASTDDS_DEFAULT_SEGMENT or dds_profile_set(environ):
         return None
+    profile = f'<prefix>/share/pedmtl_ros/config/{LARGE_IMAGES_PROFILE}'
+    if input_topic is not None:
+        return (f'{input_topic} frames are {nbytes / 1024:.0f} KiB, more than Fast DDS default '
+                f'of {FASTDDS_DEFAULT_SEGMENT // 1024} KiB for the shared-memory segment: a '
+                'camera driver running under Fast DDS defaults loses many of them before any '
+                f'subscriber sees them; export FASTRTPS_DEFAULT_PROFILES_FILE={profile} for the '
+                'driver and the node, or use the compressed transport (reported once)')
     return (f'/pedestrians/image_annotated frames are {nbytes / 1024:.0f} KiB, more than Fast '
             f'DDS default of {FASTDDS_DEFAULT_SEGMENT // 1024} KiB for the shared-memory segment: '
             'while a viewer subscribes, /pedestrians/intent can stall for up to a second; '
-            'export FASTRTPS_DEFAULT_PROFILES_FILE=<prefix>/share/pedmtl_ros/config/'
-            f'{LARGE_IMAGES_PROFILE} before starting the node (reported once)')
+            f'export FASTRTPS_DEFAULT_PROFILES_FILE={profile} before starting the node '
+            '(reported once)')
 
 
 def incompatible_qos_message(topic, policy, reliability):
