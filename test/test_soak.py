@@ -98,6 +98,10 @@ def test_plot_soak_writes_two_panels(tmp_path):
                      np.array([5.0, math.nan, 6.0]))
     image = cv2.imread(str(path))
     assert image.shape[0] == 840 and image.shape[1] == 640
+    both = cv2.imread(str(plot_soak(tmp_path / 'both.png', [0, 1, 2], [10.0, 11.0, 11.0],
+                                    np.array([5.0, math.nan, 6.0]), np.array([3.0, 4.0, 4.0]))))
+    assert both.shape == image.shape
+    assert (both[420:] != image[420:]).any()  # the processing line is drawn
 
 
 def test_run_soak_streams_through_the_node(tmp_path):
@@ -130,5 +134,7 @@ def test_run_soak_streams_through_the_node(tmp_path):
     assert summary['annotated_images_received'] > 20
     assert 0 < summary['node_engine_ms_p50'] <= summary['node_latency_ms_p50']
     assert len(record['per_second']['rss_mb']) == 6
+    assert len(record['per_second']['processing_ms']) == 6
+    assert any(v and v > 0 for v in record['per_second']['processing_ms'])
     assert all(v > 50 for v in record['per_second']['rss_mb'])
     assert (out / 'soak.png').is_file()

@@ -181,8 +181,9 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
         for status in msg.status:
             if status.name.startswith('pedmtl_ros'):
                 diagnostics.update({kv.key: kv.value for kv in status.values})
-                processing['t'].append(time.monotonic() - start[0])
-                processing['ms'].append(float(diagnostics.get('processing_ms', 'nan')))
+                if math.isfinite(start[0]):  # the stream has started
+                    processing['t'].append(time.monotonic() - start[0])
+                    processing['ms'].append(float(diagnostics.get('processing_ms', 'nan')))
 
     node.create_subscription(PointCloud2, '/pedestrians/intent', on_intent,
                              QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
@@ -238,11 +239,13 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
                              process.returncode == 0)
     seconds_run = len(samples['t'])
     p95 = per_second(arrivals, latencies, seconds_run, lambda v: np.percentile(v, 95))
+    work = per_second(processing['t'], processing['ms'], seconds_run, np.median)
     record = {'summary': summary, 'per_second': {
         't': samples['t'], 'rss_mb': samples['rss_mb'], 'sent': samples['sent'],
-        'latency_p95_ms': [None if math.isnan(v) else v for v in p95.tolist()]}}
+        'latency_p95_ms': [None if math.isnan(v) else v for v in p95.tolist()],
+        'processing_ms': [None if math.isnan(v) else v for v in work.tolist()]}}
     (out_dir / 'soak.json').write_text(json.dumps(record, indent=2))
-    plot_soak(out_dir / 'soak.png', samples['t'], samples['rss_mb'], p95)
+    plot_soak(out_dir / 'soak.png', samples['t'], samples['rss_mb'], p95, work)
     return summary
 
 
@@ -306,20 +309,25 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
         'rss_ok': growth < RSS_GROWTH_BAR, 'latency_ok': drift <= DRIFT_BAR}
 
 
-def plot_soak(path, times, rss, p95):
+def plot_soak(path, times, rss, p95, processing=None):
     """
-    Plot memory and latency p95 over the run, one panel each, into one PNG.
+    Plot memory, and latency p95 beside the node's processing time, one panel each.
 
     :param path: the PNG
     :param times: ``[S]`` seconds
     :param rss: ``[S]`` MB
     :param p95: ``[S]`` ms (NaN where no cloud arrived)
+    :param processing: ``[S]`` ms, the node's processing time per frame (NaN where its
+        diagnostics had none), or ``None``
     :returns: the path
     """
+    series = {'latency p95': (times, p95)}
+    if processing is not None:
+        series['node processing'] = (times, processing)
     with tempfile.TemporaryDirectory() as scratch:
         top = line_plot(Path(scratch) / 'rss.png', {'node RSS': (times, rss)}, 'seconds', 'MB',
                         'detector_node resident memory')
-        bottom = line_plot(Path(scratch) / 'p95.png', {'latency p95': (times, p95)},
-                           'seconds', 'ms', 'pipeline latency p95 per second')
+        bottom = line_plot(Path(scratch) / 'p95.png', series, 'seconds', 'ms',
+                           'pipeline latency p95 and processing time per second')
         cv2.imwrite(str(path), np.vstack([cv2.imread(str(top)), cv2.imread(str(bottom))]))
     return path
