@@ -524,10 +524,10 @@ def large_image_warning(nbytes, rmw, environ, input_topic=None):
       them, are dropped and resent late by the reliable protocol (measured: stalls of
       0.5-1 s for a planner in another process).
     - Camera input (``input_topic`` given): a driver publishing larger frames under the
-      defaults loses many before any subscriber sees them (measured at 30 Hz: 81, 100 and
-      138 of 180 raw frames of 675-720 KiB reached a plain listener; all 180 with the shipped
-      profile in the driver's process). The node's own profile cannot help: the segment is
-      the driver's.
+      defaults loses many before any subscriber sees them (measured with ``pedmtl soak`` on
+      a raw bag at 30 Hz: 262 and 275 of 600 frames of 675 KiB reached the node, 600 of 600
+      with the shipped profile; RELIABILITY.md). The node's own profile cannot help: the
+      segment is the driver's.
 
     :param nbytes: the image's data size
     :param rmw: the RMW implementation's identifier
