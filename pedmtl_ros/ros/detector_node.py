@@ -222,8 +222,7 @@ class DetectorNode(Node):
         self.timings = deque(maxlen=TIMING_WINDOW)
         self._timings_lock = threading.Lock()  # the worker appends, the timer reads
         self._warned = {}
-        self._large_images_checked = False
-        self._large_input_checked = False
+        self._large_reported = set()  # 'input', 'annotated': each warned about once
         input_qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=INPUT_DEPTH,
             reliability=(ReliabilityPolicy.RELIABLE if p['reliability'] == 'reliable'
@@ -375,13 +374,8 @@ class DetectorNode(Node):
             self.stats['bad'] += 1
             self.warn('input', f'bad image skipped: {exc}')
             return
-        if (isinstance(msg, Image) and len(msg.data) > FASTDDS_DEFAULT_SEGMENT and
-                not self._large_input_checked):
-            self._large_input_checked = True  # the first large frame: reported once
-            text = large_image_warning(len(msg.data), rclpy.get_rmw_implementation_identifier(),
-                                       os.environ, self.input_topic)
-            if text:
-                self.get_logger().warning(text)
+        if isinstance(msg, Image):
+            self.report_large_image('input', len(msg.data), self.input_topic)
         stamp = conversions.stamp_to_seconds(msg.header.stamp)
         decision, reason = self.sampler.decide(stamp, rgb.shape[:2])
         if decision == SKIP:
@@ -411,15 +405,26 @@ class DetectorNode(Node):
         self.stats['processed'] += 1
         if self.image_pub.get_subscription_count():
             image = conversions.rgb_to_image(annotate(rgb, table), msg.header)
-            if len(image.data) > FASTDDS_DEFAULT_SEGMENT and not self._large_images_checked:
-                self._large_images_checked = True
-                text = large_image_warning(len(image.data),
-                                           rclpy.get_rmw_implementation_identifier(), os.environ)
-                if text:
-                    self.get_logger().warning(text)
+            self.report_large_image('annotated', len(image.data))
             self.image_pub.publish(image)
         if self.marker_pub.get_subscription_count():
             self.marker_pub.publish(markers(table, msg.header))
+
+    def report_large_image(self, kind, nbytes, input_topic=None):
+        """
+        Warn once per kind about raw images too large for Fast DDS's default segment.
+
+        :param kind: ``'input'`` or ``'annotated'``
+        :param nbytes: the image's data size
+        :param input_topic: the camera topic, for input images
+        """
+        if kind in self._large_reported or nbytes <= FASTDDS_DEFAULT_SEGMENT:
+            return
+        self._large_reported.add(kind)  # the first large frame of its kind
+        text = large_image_warning(nbytes, rclpy.get_rmw_implementation_identifier(),
+                                   os.environ, input_topic)
+        if text:
+            self.get_logger().warning(text)
 
     def build_table(self, result, size):
         """

@@ -273,13 +273,13 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
     """
     baseline, final, growth = rss_growth(samples['t'], samples['rss_mb'], warmup_s)
     first, last, ratio = latency_drift(arrivals, latencies, warmup_s)
-    work = None
+    work = None  # the same thirds of the node's processing time, when it reported enough
     if processing:
         times, ms = np.asarray(processing['t'], float), np.asarray(processing['ms'], float)
         try:
             work = latency_drift(times[np.isfinite(ms)], ms[np.isfinite(ms)], warmup_s)
         except ValueError:
-            work = None
+            pass
     drift = ratio / work[2] if work else ratio  # the machine's speed taken out
     received = int(diagnostics.get('received', 0) or 0)
     dropped = int(diagnostics.get('dropped', 0) or 0)
