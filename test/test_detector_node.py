@@ -431,11 +431,12 @@ def test_detector_node_reports_incompatible_qos_once(run):
 
 def test_detector_node_warns_once_about_large_raw_input_under_fastdds_defaults(run):
     import rclpy
+    from pedmtl_ros.config import dds_profile_set
     if rclpy.get_rmw_implementation_identifier() != 'rmw_fastrtps_cpp':
         pytest.skip('the warning is about Fast DDS')
-    process, harness, log = run()
-    if 'FASTRTPS_DEFAULT_PROFILES_FILE' in os.environ:
+    if dds_profile_set(os.environ):  # the node inherits this environment
         pytest.skip('a Fast DDS profile is set: the warning does not apply')
+    process, harness, log = run()
     assert 'frames are' not in log.read_text()  # the small priming frames: no warning
     big = (360, 640)  # 675 KiB of bgr8, above the 512 KiB default segment
     for index, stamp in enumerate([900.0, 900.1]):
