@@ -88,6 +88,28 @@ def test_summarize_judges_drift_with_the_machine_speed_taken_out():
     assert bare['queue_drift'] == bare['latency_drift'] and not bare['latency_ok']
 
 
+def test_summarize_allows_one_input_period_of_wait_past_the_frame_budget():
+    samples = {'t': list(range(30)), 'rss_mb': [100.0] * 30, 'sent': [0] * 30}
+    arrivals = np.linspace(0, 29.9, 300)
+    seconds = np.arange(30.0)
+    work = {'t': list(seconds), 'ms': list(np.where(seconds < 15, 90.0, 110.0))}
+
+    def judge(late_ms, rate_hz):
+        latencies = np.where(arrivals < 15, 95.0, late_ms)
+        return summarize(samples, arrivals, latencies, 900, 30, rate_hz, 0.0, {}, work)
+
+    # past the 100 ms budget each due image waits up to one input period (33 ms at 30 Hz)
+    # for the busy worker: 95 -> 150 ms is 1.2 x 95 x 110 / 90 + 33.3 = 172.7 at most
+    waited = judge(150.0, 30.0)
+    assert waited['queue_drift'] > 1.2 and waited['latency_ok']
+    assert waited['wait_allowance_ms'] == pytest.approx(1e3 / 30)
+    assert waited['latency_bound_ms'] == pytest.approx(1.2 * 95 * 110 / 90 + 1e3 / 30)
+    # a longer wait than an input period is a queue
+    assert not judge(180.0, 30.0)['latency_ok']
+    # the allowance is the input period: a slower camera leaves an image waiting longer
+    assert judge(180.0, 10.0)['latency_ok']
+
+
 def test_rss_mb_reads_this_process():
     assert rss_mb(os.getpid()) > 1.0
     assert math.isnan(rss_mb(2 ** 22 + 12345))  # above pid_max: no such process

@@ -8,11 +8,13 @@ pipeline latency of each cloud (its arrival time minus its image stamp). At the 
 three bars and writes ``soak.json`` and ``soak.png``:
 
 - memory: the resident set after warm-up grows by less than 5%;
-- latency: no queue builds up. The p95 of the last third of the run (after warm-up), over
-  that of the first third, divided by the same ratio of the node's own per-frame processing
-  time (from ``/diagnostics``), is at most 1.2. A queue raises the latency while each frame's
-  work stays the same; a machine that slows down raises both, and is reported
-  (``latency_drift``, ``processing_drift``) but not judged;
+- latency: no queue builds up. The p95 of the last third of the run (after warm-up) is at
+  most 1.2 times that of the first third, times the drift of the node's own per-frame
+  processing time (from ``/diagnostics``), plus one input period. A queue raises the latency
+  while each frame's work stays the same; a machine that slows down raises both, and is
+  reported (``latency_drift``, ``processing_drift``) but not judged. The input period is
+  the longest an image waits for a busy worker without a queue (the node keeps the newest),
+  a wait that appears once the processing time crosses the frame budget;
 - the node is still running and exits 0 on SIGTERM.
 """
 
@@ -267,8 +269,11 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
     :returns: a JSON-ready dict with the figures, the node's own timings of its last frames
         (``node_latency_ms_p50`` ... ``node_overhead_ms_p50`` and the overhead's parts
         ``node_transport_ms_p50`` ... ``node_output_ms_p50``, from its diagnostics) and
-        ``rss_ok`` / ``latency_ok``; ``latency_ok`` judges ``queue_drift``, which falls back to
-        ``latency_drift`` when the node's processing times are too few to split into thirds
+        ``rss_ok`` / ``latency_ok``. ``latency_ok`` holds when the last third's latency p95
+        is at most ``latency_bound_ms``: :data:`DRIFT_BAR` times the first third's, times
+        ``processing_drift`` (1 when the node's processing times are too few to split into
+        thirds), plus ``wait_allowance_ms``, one input period. ``queue_drift`` is the last
+        third's p95 over the first's divided by ``processing_drift``, without the allowance
     :raises ValueError: when the run is too short to judge
     """
     baseline, final, growth = rss_growth(samples['t'], samples['rss_mb'], warmup_s)
@@ -280,7 +285,10 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
             work = latency_drift(times[np.isfinite(ms)], ms[np.isfinite(ms)], warmup_s)
         except ValueError:
             pass
-    drift = ratio / work[2] if work else ratio  # the machine's speed taken out
+    speed = work[2] if work else 1.0  # the machine's speed, taken out
+    # without a queue, an image waits at most one input period for a busy worker
+    wait_ms = 1e3 / rate_hz
+    bound = DRIFT_BAR * first * speed + wait_ms
     received = int(diagnostics.get('received', 0) or 0)
     dropped = int(diagnostics.get('dropped', 0) or 0)
     # the node's own view of its last frames: publish time minus stamp, and its engine share
@@ -304,9 +312,9 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
         'processing_ms_first_third': work[0] if work else math.nan,
         'processing_ms_last_third': work[1] if work else math.nan,
         'processing_drift': work[2] if work else math.nan,
-        'queue_drift': drift,
+        'queue_drift': ratio / speed, 'wait_allowance_ms': wait_ms, 'latency_bound_ms': bound,
         **node_timing,
-        'rss_ok': growth < RSS_GROWTH_BAR, 'latency_ok': drift <= DRIFT_BAR}
+        'rss_ok': growth < RSS_GROWTH_BAR, 'latency_ok': last <= bound}
 
 
 def plot_soak(path, times, rss, p95, processing=None):
