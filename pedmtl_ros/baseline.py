@@ -177,7 +177,7 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=15
                 f, b, y = _batch(windows[i:i + 64], row_feats)
                 scores += model.head_from_features(f, b).tolist()
                 labels += y.int().tolist()
-        result['rows'][name] = binary_metrics(labels, scores)
+        result['rows'][name] = binary_metrics(labels, scores, groups=[w[0] for w in windows])
     all_peds = result['rows'][ROWS[0][0]]
     result.update({k: all_peds[k] for k in ('accuracy', 'f1', 'auc', 'balanced_accuracy',
                                             'trivial_accuracy', 'trivial_f1')})

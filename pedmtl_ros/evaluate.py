@@ -72,9 +72,11 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     :param progress: draw progress bars
     :returns: a JSON-ready dict: ``accuracy``, ``f1``, ``auc``, ``balanced_accuracy``,
         ``trivial_accuracy``, ``trivial_f1`` (the all-peds row), ``rows`` (each row's
-        metrics), ``map50`` (per class and ``mean``; fully occluded pedestrians are ignored
-        boxes, counted in ``map50_ignored_boxes``), ``pedestrian_ap50_by_height`` (AP and
-        ground-truth count per :data:`HEIGHT_BINS` range), ``roc`` (all-peds curve), and facts
+        metrics, with ``ci95``: 95% intervals of AUC and balanced accuracy over its
+        pedestrians, from :func:`~pedmtl_ros.metrics.bootstrap_ci`), ``map50`` (per class
+        and ``mean``; fully occluded pedestrians are ignored boxes, counted in
+        ``map50_ignored_boxes``), ``pedestrian_ap50_by_height`` (AP and ground-truth count per
+        :data:`HEIGHT_BINS` range), ``roc`` (all-peds curve), and facts
     :raises InputError: when the split has no clips with annotations
     """
     from pedmtl_ros.train import default_cache_dir
@@ -162,7 +164,7 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
               'rows': {}}
     anchors = model.detector.anchors
     for name, windows in rows.items():
-        labels, scores = [], []
+        labels, scores, groups = [], [], []
         for v, f, ped_id, label in windows:
             video = videos[v]
             row = video.ped_ids[f].index(ped_id)
@@ -171,7 +173,8 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
             p = probs[(v, f)]
             scores.append(float(p[coded['anchor'][0], coded['row'][0], coded['col'][0]]))
             labels.append(label)
-        metrics = binary_metrics(labels, scores)
+            groups.append((v, ped_id))
+        metrics = binary_metrics(labels, scores, groups=groups)
         result['rows'][name] = metrics
         if name == ROWS[0][0]:
             result.update({k: metrics[k] for k in ('accuracy', 'f1', 'auc',
@@ -212,6 +215,13 @@ def format_result(result):
                      f'{m["auc"]:>7.3f}{m["balanced_accuracy"]:>9.3f}{m["recall_cross"]:>7.3f}'
                      f'{m["recall_not_cross"]:>7.3f}{m["trivial_accuracy"]:>18.3f}'
                      f'{m["trivial_f1"]:>7.3f}')
+    intervals = [f'{name} ({m["ci95"]["groups"]} pedestrians) AUC '
+                 f'{m["ci95"]["auc"][0]:.3f}-{m["ci95"]["auc"][1]:.3f}, bal.acc '
+                 f'{m["ci95"]["balanced_accuracy"][0]:.3f}-'
+                 f'{m["ci95"]["balanced_accuracy"][1]:.3f}'
+                 for name, m in result['rows'].items() if 'ci95' in m]
+    if intervals:
+        lines.append('95% intervals, pedestrians resampled: ' + '; '.join(intervals))
     if result.get('map50'):  # the sequential baseline detects nothing of its own
         nms = result.get('nms_threshold')
         lines.append(f'detection AP@0.5{f" (NMS {nms:g})" if nms is not None else ""}: ' +

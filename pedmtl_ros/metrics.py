@@ -47,16 +47,18 @@ def auc(labels, scores):
     return float(np.trapezoid(tpr, fpr))
 
 
-def binary_metrics(labels, scores, threshold=0.5):
+def binary_metrics(labels, scores, threshold=0.5, groups=None):
     """
     Score binary predictions.
 
     :param labels: ``[N]`` 0/1 ground truth (1 = crossing)
     :param scores: ``[N]`` predicted probabilities of 1
     :param threshold: predict 1 at or above this
+    :param groups: ``[N]`` the pedestrian of each window, for 95% intervals (or ``None``)
     :returns: a dict with ``count``, ``positive_rate``, ``accuracy``, ``f1``, ``auc``,
         ``balanced_accuracy``, ``recall_cross``, ``recall_not_cross``, ``precision``,
-        ``trivial_accuracy`` and ``trivial_f1`` (always predicting 1)
+        ``trivial_accuracy`` and ``trivial_f1`` (always predicting 1); with ``groups``, also
+        ``ci95``: :func:`bootstrap_ci` over the pedestrians (NaN bounds without windows)
     """
     y = np.asarray(labels, dtype=np.int64)
     p = (np.asarray(scores, dtype=np.float64) >= threshold).astype(np.int64)
@@ -73,10 +75,72 @@ def binary_metrics(labels, scores, threshold=0.5):
     precision = ratio(tp, tp + fp)
     f1 = ratio(2 * tp, 2 * tp + fp + fn)
     rate = ratio(int(y.sum()), n)
-    return {'count': n, 'positive_rate': rate, 'accuracy': ratio(tp + tn, n), 'f1': f1,
-            'auc': auc(y, scores), 'balanced_accuracy': (recall_pos + recall_neg) / 2,
-            'recall_cross': recall_pos, 'recall_not_cross': recall_neg, 'precision': precision,
-            'trivial_accuracy': rate, 'trivial_f1': ratio(2 * rate, 1 + rate) if n else rate}
+    metrics = {'count': n, 'positive_rate': rate, 'accuracy': ratio(tp + tn, n), 'f1': f1,
+               'auc': auc(y, scores), 'balanced_accuracy': (recall_pos + recall_neg) / 2,
+               'recall_cross': recall_pos, 'recall_not_cross': recall_neg,
+               'precision': precision, 'trivial_accuracy': rate,
+               'trivial_f1': ratio(2 * rate, 1 + rate) if n else rate}
+    if groups is not None:
+        nan = [float('nan')] * 2
+        metrics['ci95'] = (bootstrap_ci(y, scores, groups, threshold=threshold) if n else
+                           {'auc': nan, 'balanced_accuracy': nan, 'groups': 0})
+    return metrics
+
+
+def bootstrap_ci(labels, scores, groups, rounds=1000, level=0.95, seed=0, threshold=0.5):
+    """
+    Bound AUC and balanced accuracy by resampling whole groups (pedestrians) with replacement.
+
+    A pedestrian's windows share one label and overlap in time, so they are not independent
+    samples: resampling windows would give intervals far too narrow. Each round draws as many
+    groups as there are, with replacement, and scores all their windows; rounds that draw a
+    single class are left out of the AUC's percentiles.
+
+    :param labels: ``[N]`` 0/1 ground truth
+    :param scores: ``[N]`` predicted probabilities of 1
+    :param groups: ``[N]`` hashable group keys (for example ``(video, pedestrian id)``)
+    :param rounds: bootstrap rounds
+    :param level: the interval's coverage
+    :param seed: the resampling seed
+    :param threshold: predict 1 at or above this (for balanced accuracy)
+    :returns: ``{'auc': [low, high], 'balanced_accuracy': [low, high], 'groups': G}``, NaN
+        bounds when no round has both classes
+    :raises ValueError: when the lengths differ, there are no windows, or ``level`` is not
+        in (0, 1)
+    """
+    labels = np.asarray(labels, dtype=np.int64)
+    scores = np.asarray(scores, dtype=np.float64)
+    if not len(labels) == len(scores) == len(groups):
+        raise ValueError(f'labels, scores and groups differ in length: {len(labels)}, '
+                         f'{len(scores)}, {len(groups)}')
+    if not len(labels):
+        raise ValueError('no windows to bootstrap')
+    if not 0.0 < level < 1.0:
+        raise ValueError(f'level must be in (0, 1), got {level}')
+    keys = {}
+    index = np.array([keys.setdefault(g, len(keys)) for g in groups])
+    members = [np.flatnonzero(index == g) for g in range(len(keys))]
+    predicted = scores >= threshold
+    rng = np.random.default_rng(seed)
+    aucs, balanced = [], []
+    for _ in range(rounds):
+        chosen = rng.integers(0, len(members), len(members))
+        rows = np.concatenate([members[g] for g in chosen])
+        y, hit = labels[rows], predicted[rows] == labels[rows].astype(bool)
+        pos = y == 1
+        if pos.all() or not pos.any():
+            continue
+        aucs.append(auc(y, scores[rows]))
+        balanced.append((hit[pos].mean() + hit[~pos].mean()) / 2)
+    tail = (1.0 - level) / 2 * 100
+
+    def bounds(values):
+        if not values:
+            return [float('nan'), float('nan')]
+        return [float(v) for v in np.percentile(values, [tail, 100 - tail])]
+
+    return {'auc': bounds(aucs), 'balanced_accuracy': bounds(balanced),
+            'groups': len(members)}
 
 
 def average_precision(scores, matched, num_truth):

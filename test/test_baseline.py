@@ -20,6 +20,9 @@ def test_baseline_trains_and_reports_honest_rows(tmp_path):
     labels = [t.label for t in tracks
               for _ in [f for f in t.frames.tolist() if f % 3 == 0][3:]]
     assert row['count'] == len(labels)
+    # its intervals resample the pedestrians that have a window
+    assert row['ci95']['groups'] == sum(
+        1 for t in tracks if len([f for f in t.frames.tolist() if f % 3 == 0]) >= 4)
     assert row['trivial_accuracy'] == pytest.approx(sum(labels) / len(labels))
     assert 0.0 <= row['accuracy'] <= 1.0
     assert result['rows']['peds > 120 px']['count'] <= row['count']

@@ -1,12 +1,14 @@
 """Evaluation: protocol windows, honest metrics, JSON keys, layer sweep."""
 
 import json
+import math
 
 from conftest import tiny_config
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.cli import main
 from pedmtl_ros.data import pie
-from pedmtl_ros.data.frames import frame_step, split_videos, video_targets
+from pedmtl_ros.data.frames import (frame_step, split_videos, video_targets,
+                                    window_samples)
 from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.evaluate import evaluate, format_result, HEIGHT_BINS, parse_layers
 from pedmtl_ros.model.multitask import MultitaskNet
@@ -66,6 +68,13 @@ def test_evaluate_trivial_baseline_is_positive_rate(setup):
     assert sum(m['boxes'] for m in bins.values()) == visible > 0
     text = format_result(result)
     assert 'always-cross acc' in text and 'AUC' in text
+    # the intervals resample the row's pedestrians, one label each
+    pedestrians = {(v, ped) for v, _, ped, _ in window_samples(
+        dataset, videos, 'test', step, result['seq_len'])}
+    assert row['ci95']['groups'] == len(pedestrians) > 1
+    low, high = row['ci95']['auc']
+    assert math.isnan(row['auc']) or low <= row['auc'] <= high
+    assert f'({len(pedestrians)} pedestrians) AUC' in text
 
 
 def test_eval_cli_json_and_layer_sweep(setup, capsys, tmp_path):

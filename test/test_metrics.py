@@ -3,8 +3,8 @@
 import math
 
 import numpy as np
-from pedmtl_ros.metrics import (auc, average_precision, binary_metrics, match_detections,
-                                match_in_height_range, roc_curve)
+from pedmtl_ros.metrics import (auc, average_precision, binary_metrics, bootstrap_ci,
+                                match_detections, match_in_height_range, roc_curve)
 import pytest
 
 
@@ -87,3 +87,31 @@ def test_match_in_height_range_scores_only_its_own_heights():
     assert match_in_height_range(dets, scores, [small], 0, 50, ignore_boxes=hidden)[2] == -1
     with pytest.raises(ValueError, match='high > low'):
         match_in_height_range(dets, scores, [small], 50, 50)
+
+
+def test_bootstrap_ci_resamples_whole_pedestrians():
+    rng = np.random.default_rng(0)
+    labels = np.array([1] * 12 + [0] * 8)
+    scores = np.clip(0.25 * labels + rng.random(20) * 0.75, 0, 1)
+    one_each = bootstrap_ci(labels, scores, list(range(20)), rounds=300)
+    # the same 20 pedestrians with 50 identical windows each: the same interval, since whole
+    # pedestrians are drawn (and AUC and balanced accuracy do not change with repetition)
+    repeated = bootstrap_ci(np.repeat(labels, 50), np.repeat(scores, 50),
+                            np.repeat(np.arange(20), 50), rounds=300)
+    assert repeated == one_each and repeated['groups'] == 20
+    low, high = one_each['auc']
+    assert low <= auc(labels, scores) <= high and low < high
+    # resampling windows as if independent gives a far narrower, overconfident interval
+    naive = bootstrap_ci(np.repeat(labels, 50), np.repeat(scores, 50), list(range(1000)),
+                         rounds=300)
+    assert naive['auc'][1] - naive['auc'][0] < (high - low) / 3
+
+
+def test_bootstrap_ci_separable_and_misuse():
+    ci = bootstrap_ci([1, 1, 0, 0], [0.9, 0.8, 0.2, 0.1], ['a', 'b', 'c', 'd'], rounds=50)
+    assert ci['auc'] == [1.0, 1.0] and ci['balanced_accuracy'] == [1.0, 1.0]
+    assert all(math.isnan(v) for v in bootstrap_ci([1, 1], [0.5, 0.6], [0, 1])['auc'])
+    with pytest.raises(ValueError, match='differ in length'):
+        bootstrap_ci([1, 0], [0.5], [0, 1])
+    with pytest.raises(ValueError, match='level'):
+        bootstrap_ci([1, 0], [0.5, 0.4], [0, 1], level=95)
