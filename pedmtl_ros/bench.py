@@ -12,6 +12,11 @@ for each pedestrian count:
 - **single shot, serial heads**: the same engine with the heads one after the other;
 - **single shot, optimized**: batch norm folded, each frame's first ConvLSTM projection kept in
   a ring instead of recomputed for the whole window;
+- **single shot, lookahead**: the optimized engine that runs the next window's first ``T - 1``
+  ConvLSTM steps in the background once a frame's result is out (``lookahead``). Its time is
+  a frame's latency when the frame arrives after those steps are done (the bench waits for
+  them, untimed, before the next variant runs); their own time is the ``ahead`` stage, work
+  moved off the latency path, not removed;
 - **sequential**: the detector, then per pedestrian a VGG16 crop encoding and the ConvLSTM and
   box LSTM over its cached window (per-track caches, as a streaming port would keep).
 
@@ -158,9 +163,12 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     parallel = StreamingEngine(model, device, conf_threshold=0.25)
     serial = StreamingEngine(model, device, conf_threshold=0.25, parallel=False)
     optimized = StreamingEngine(model, device, conf_threshold=0.25, optimize=True)
+    lookahead = StreamingEngine(model, device, conf_threshold=0.25, optimize=True,
+                                lookahead=True)
+    engines = (parallel, serial, optimized, lookahead)
     detector_optimized = optimized.detector
-    scenes = [_SceneDetector(engine.detector) for engine in (parallel, serial, optimized)]
-    for engine, scene in zip((parallel, serial, optimized), scenes):
+    scenes = [_SceneDetector(engine.detector) for engine in engines]
+    for engine, scene in zip(engines, scenes):
         engine.detector = scene
     sync = torch.cuda.synchronize if str(device).startswith('cuda') else (lambda: None)
     results = []
@@ -173,7 +181,7 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     # per-stage times of the single-shot engines, from each timed frame's FrameResult: of
     # the current count in per_count, of every count in stages (merged after each count)
     stages = {name: {} for name in ('single_shot', 'single_shot_serial',
-                                    'single_shot_optimized')}
+                                    'single_shot_optimized', 'single_shot_lookahead')}
     recording = [False]
 
     def single_shot(engine, count, name):
@@ -213,9 +221,8 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
         per_count = {name: {} for name in stages}
         # fill every engine's window and every track's cache first
         for _ in range(model.config.seq_len):
-            parallel.process(next_frame())
-            serial.process(next_frame())
-            optimized.process(next_frame())
+            for engine in engines:
+                engine.process(next_frame())
         with torch.inference_mode():
             feature = sequential.crop_features(torch.rand(1, 3, 224, 224, device=device))[0]
         stream.fill(range(count), feature, [0.4, 0.4, 0.45, 0.6])
@@ -225,6 +232,8 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
                     'detector_optimized': optimized_detector,
                     'single_shot_optimized': single_shot(optimized, count,
                                                          'single_shot_optimized'),
+                    'single_shot_lookahead': single_shot(lookahead, count,
+                                                         'single_shot_lookahead'),
                     'sequential': sequential_run(count)}
         times = {name: [] for name in variants}
         for round_index in range(warmup + repeats):
@@ -236,6 +245,7 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
                 sync()
                 if round_index >= warmup:
                     times[name].append((time.perf_counter() - start) * 1e3)
+                lookahead.wait_ahead()  # its background steps end before the next variant
         row = {'peds': count}
         for name, values in times.items():
             row[f'{name}_ms'] = float(np.median(values))
@@ -253,9 +263,9 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
         log(f'{count:3d} peds: detector {row["detector_ms"]:.1f} ms (optimized '
             f'{row["detector_optimized_ms"]:.1f}), single shot '
             f'{row["single_shot_ms"]:.1f} ms (serial {row["single_shot_serial_ms"]:.1f}, '
-            f'optimized {row["single_shot_optimized_ms"]:.1f}), '
-            f'sequential {row["sequential_ms"]:.1f} ms')
-    for engine in (parallel, serial, optimized):
+            f'optimized {row["single_shot_optimized_ms"]:.1f}, lookahead '
+            f'{row["single_shot_lookahead_ms"]:.1f}), sequential {row["sequential_ms"]:.1f} ms')
+    for engine in engines:
         engine.close()
     crop_ms = None
     if results:
@@ -297,7 +307,8 @@ def write_plot(result, path):
     peds = [r['peds'] for r in result['results']]
     series = {name.replace('_', ' '): (peds, [r[f'{name}_ms'] for r in result['results']])
               for name in ('detector', 'detector_optimized', 'single_shot',
-                           'single_shot_serial', 'single_shot_optimized', 'sequential')}
+                           'single_shot_serial', 'single_shot_optimized',
+                           'single_shot_lookahead', 'sequential')}
     return line_plot(path, series, 'pedestrians', 'ms per frame',
                      f'{result["config"]} on {result["device"]} ({result["threads"]} threads)')
 
@@ -310,13 +321,16 @@ def format_table(result):
     :returns: the table text
     """
     lines = ['| peds | detector ms | single shot ms | serial heads ms | optimized detector ms | '
-             'optimized single shot ms | optimized ratio | sequential ms |',
-             '|---|---|---|---|---|---|---|---|']
+             'optimized single shot ms | optimized ratio | lookahead single shot ms | '
+             'lookahead ratio | sequential ms |',
+             '|---|---|---|---|---|---|---|---|---|---|']
     for r in result['results']:
         ratio = r['single_shot_optimized_ms'] / r['detector_optimized_ms']
+        ahead = r['single_shot_lookahead_ms'] / r['detector_optimized_ms']
         lines.append(f'| {r["peds"]} | {r["detector_ms"]:.1f} | {r["single_shot_ms"]:.1f} | '
                      f'{r["single_shot_serial_ms"]:.1f} | {r["detector_optimized_ms"]:.1f} | '
                      f'{r["single_shot_optimized_ms"]:.1f} | {ratio:.2f} | '
+                     f'{r["single_shot_lookahead_ms"]:.1f} | {ahead:.2f} | '
                      f'{r["sequential_ms"]:.1f} |')
     return '\n'.join(lines)
 
@@ -328,7 +342,7 @@ def format_stages(result):
     :param result: the dict of :func:`run_bench`
     :returns: the table text
     """
-    names = ('trunk', 'detector', 'intent', 'associate')
+    names = ('trunk', 'detector', 'intent', 'associate', 'ahead')
     lines = ['| engine | ' + ' | '.join(f'{n} ms' for n in names) + ' |',
              '|---|' + '---|' * len(names)]
     for engine, found in result['stages_ms'].items():

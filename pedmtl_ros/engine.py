@@ -82,6 +82,19 @@ class FeatureRing:
             return self.data
         return torch.cat([self.data[self.next:], self.data[:self.next]])
 
+    def newest(self, count):
+        """
+        Return the newest frames, oldest of them first, as a copy.
+
+        :param count: how many (at most ``len(self)``)
+        :returns: ``[count, C, H, W]``, owned by the caller (later pushes do not change it)
+        :raises ValueError: when fewer frames are buffered
+        """
+        if not 0 <= count <= len(self):
+            raise ValueError(f'{count} frames asked of a ring holding {len(self)}')
+        index = (self.next - count + torch.arange(count)) % self.capacity
+        return self.data[index.to(self.data.device)]
+
     def reset(self):
         """Forget every buffered frame."""
         self.count = 0
@@ -130,7 +143,8 @@ class StreamingEngine:
     """Run the multitask network frame by frame."""
 
     def __init__(self, model, device='cpu', conf_threshold=0.25, nms_threshold=0.45,
-                 intent_threshold=0.5, parallel=True, max_detections=300, optimize=False):
+                 intent_threshold=0.5, parallel=True, max_detections=300, optimize=False,
+                 lookahead=False):
         """
         Prepare the model, the ring buffer and the two head threads.
 
@@ -146,10 +160,18 @@ class StreamingEngine:
             channels-last memory format, and keep each frame's first-layer ConvLSTM input
             projection in a second ring so it is computed once instead of ``T`` times
             (outputs equal the reference within 1e-4)
-        :raises ValueError: for a bad device or threshold
+        :param lookahead: with ``optimize``, once a frame's result is out, run the next
+            window's first ``T - 1`` ConvLSTM steps (its frames are all in) in a background
+            thread, so the next frame waits for one step instead of ``T``. The arithmetic is
+            the same; the work moves between frames, off the latency path, and needs the
+            idle time between them (at the weights' frame rate)
+        :raises ValueError: for a bad device or threshold, or ``lookahead`` without
+            ``optimize``
         """
         if not 0.0 <= intent_threshold <= 1.0:
             raise ValueError(f'intent_threshold must lie in [0, 1], got {intent_threshold}')
+        if lookahead and not optimize:
+            raise ValueError('lookahead needs optimize=True (it keeps the input projections)')
         self.device = resolve_device(device)
         model = model.to(self.device).eval()
         if optimize:
@@ -179,18 +201,34 @@ class StreamingEngine:
         self.pool = ThreadPoolExecutor(2, thread_name_prefix='pedmtl-head',
                                        initializer=torch.set_num_threads,
                                        initargs=(self.head_threads,)) if parallel else None
+        # the next window's first T - 1 steps run here, with all the caller's threads
+        self.lookahead = lookahead
+        self.ahead_pool = ThreadPoolExecutor(1, thread_name_prefix='pedmtl-ahead',
+                                             initializer=torch.set_num_threads,
+                                             initargs=(torch.get_num_threads(),)) \
+            if lookahead else None
+        self._ahead = None  # the future of those steps' states, for the next frame
+        self._ahead_span = None  # the (start, end) of the steps the current frame used
 
     def reset(self):
         """Empty the ring buffer: intention is unknown until it refills."""
         self.ring.reset()
         if self.gates is not None:
             self.gates.reset()
+        self._drop_ahead()
 
     def close(self):
         """Stop the head threads."""
-        if self.pool is not None:
-            self.pool.shutdown(wait=True)
-            self.pool = None
+        self._drop_ahead()
+        for name in ('pool', 'ahead_pool'):
+            if getattr(self, name) is not None:
+                getattr(self, name).shutdown(wait=True)
+                setattr(self, name, None)
+
+    def _drop_ahead(self):
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and not ahead.cancel():
+            ahead.exception()  # let a running job finish before its window goes
 
     def __enter__(self):
         """
@@ -217,10 +255,39 @@ class StreamingEngine:
 
     def _intent_from_gates(self, tap):
         # the new frame's input projection, once; the window's older ones are in the ring
-        self.gates.push(self.model.intent.input_gates(tap)[0])
+        head = self.model.intent
+        self.gates.push(head.input_gates(tap)[0])
+        ahead, self._ahead = self._ahead, None
         if not self.gates.full:
             return None
-        return self.model.intent.forward_gates(self.gates.ordered().unsqueeze(0))
+        if ahead is not None:
+            # the window's first T - 1 steps ran after the last frame: only this one is left
+            states, self._ahead_span = ahead.result()
+            newest = self.gates.newest(1).unsqueeze(0)  # [1, 1, 4 * hidden, H', W']
+            return head.readout(head.advance(newest, states))
+        return head.forward_gates(self.gates.ordered().unsqueeze(0))
+
+    def _schedule_ahead(self):
+        steps = self.gates.capacity - 1
+        if steps < 1 or len(self.gates) < steps:
+            return
+        prefix = self.gates.newest(steps).unsqueeze(0)  # [1, T - 1, 4 * hidden, H', W']
+        self._ahead = self.ahead_pool.submit(self._advance, prefix)
+
+    def _advance(self, prefix):
+        with torch.inference_mode():
+            start = time.perf_counter()
+            states = self.model.intent.advance(prefix)
+            return states, (start, time.perf_counter())
+
+    def wait_ahead(self):
+        """
+        Wait for the next window's steps under way in the background (``lookahead``).
+
+        :returns: their ``(start, end)`` in ``time.perf_counter()`` seconds, or ``None`` when
+            none are under way
+        """
+        return None if self._ahead is None else self._ahead.result()[1]
 
     def process(self, image):
         """
@@ -252,6 +319,8 @@ class StreamingEngine:
             outputs = [future.result() for future in futures]
         else:
             outputs = [self._timed(name, timings, fn, arg) for name, fn, arg in jobs]
+        if self._ahead_span is not None:
+            timings['ahead'], self._ahead_span = self._ahead_span, None  # ran before this frame
         with torch.inference_mode():
             start = time.perf_counter()
             detections = detections_from_raw(outputs[0], self.detector, image.shape[:2],
@@ -269,6 +338,8 @@ class StreamingEngine:
                                                detections.scores[is_ped].cpu().tolist(),
                                                p_cross, cells.cpu().tolist()))
             timings['associate'] = (start, time.perf_counter())
+        if self.lookahead:
+            self._schedule_ahead()
         return FrameResult(records, detections, ready, len(self.ring), timings)
 
     def _intent_label(self, p_cross):

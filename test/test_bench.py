@@ -26,7 +26,7 @@ def test_bench_measures_every_variant(tmp_path):
     assert [r['peds'] for r in result['results']] == [0, 3]
     for row in result['results']:
         for name in ('detector', 'single_shot', 'single_shot_serial', 'detector_optimized',
-                     'single_shot_optimized', 'sequential'):
+                     'single_shot_optimized', 'single_shot_lookahead', 'sequential'):
             assert row[f'{name}_ms'] > 0 and row[f'{name}_p95_ms'] >= row[f'{name}_ms']
         assert 0 < row['postprocess_ms'] < row['single_shot_optimized_ms']
         rounds = row['rounds_ms']
@@ -49,8 +49,13 @@ def test_bench_measures_every_variant(tmp_path):
         assert {'trunk', 'detector', 'associate'} <= set(found)
         assert all(v > 0 for v in found.values())
     assert 'intent' in result['stages_ms']['single_shot_optimized']
+    # the lookahead engine's window steps ran before each timed frame, in the background
+    assert result['stages_ms']['single_shot_lookahead']['ahead'] > 0
+    assert 'ahead' not in result['stages_ms']['single_shot_optimized']
+    ahead = row['single_shot_lookahead_ms'] / row['detector_optimized_ms']
+    assert table.splitlines()[3].split(' | ')[8] == f'{ahead:.2f}'
     stages = format_stages(result)
-    assert stages.count('\n') == 8
+    assert stages.count('\n') == 9
     first, last = result['results'][0], result['results'][-1]
     growth = (last['postprocess_ms'] - first['postprocess_ms']) / first['single_shot_optimized_ms']
     assert f'{100 * growth:+.2f}% of the optimized single shot at 0' in stages

@@ -35,6 +35,18 @@ def test_feature_ring_rejects_wrong_shape():
         FeatureRing(2, (1, 2, 2)).push(torch.zeros(1, 3, 3))
 
 
+def test_feature_ring_newest_is_a_copy_in_order():
+    ring = FeatureRing(3, (1, 1, 1))
+    for value in range(4):  # wrapped: holds 1, 2, 3
+        ring.push(torch.full((1, 1, 1), float(value)))
+    newest = ring.newest(2)
+    assert newest.flatten().tolist() == [2.0, 3.0]
+    ring.push(torch.full((1, 1, 1), 9.0))  # overwrites 1 in place; the copy keeps its values
+    assert newest.flatten().tolist() == [2.0, 3.0] and ring.newest(1).item() == 9.0
+    with pytest.raises(ValueError, match='4 frames asked of a ring holding 3'):
+        ring.newest(4)
+
+
 def _frames(n, seed=0):
     rng = np.random.default_rng(seed)
     return [rng.integers(0, 256, (120, 200, 3), dtype=np.uint8) for _ in range(n)]
@@ -162,6 +174,34 @@ def test_engine_optimized_path_equals_reference(tiny_model, intent_pool):
     assert all(layer.bn is None for layer in fast.model.modules()
                if hasattr(layer, 'bn'))
     assert any(getattr(layer, 'bn', None) is not None for layer in tiny_model.modules())
+
+
+def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model):
+    frames = _frames(12)
+    kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
+              'optimize': True}
+    t = tiny_model.config.seq_len
+    with StreamingEngine(tiny_model, **kwargs) as whole, \
+            StreamingEngine(tiny_model, lookahead=True, **kwargs) as ahead:
+        for index, frame in enumerate(frames):
+            if index == 7:  # a gap in the stream: both windows start again
+                whole.reset()
+                ahead.reset()
+                assert ahead._ahead is None
+            a, b = whole.process(frame), ahead.process(frame)
+            assert a.intent_ready == b.intent_ready
+            # the next window's first T - 1 steps are under way once T - 1 frames are in
+            assert (ahead._ahead is not None) == (b.buffer_fill >= t - 1)
+            got = {p.cell: p.p_cross for p in b.pedestrians}
+            want = {p.cell: p.p_cross for p in a.pedestrians}
+            assert got.keys() == want.keys() and want
+            if a.intent_ready:
+                assert max(abs(got[c] - want[c]) for c in want) < 1e-5, index
+            else:
+                assert all(math.isnan(v) for v in got.values())
+    assert ahead.ahead_pool is None and ahead._ahead is None  # closed
+    with pytest.raises(ValueError, match='lookahead needs optimize'):
+        StreamingEngine(tiny_model, lookahead=True)
 
 
 def test_engine_head_threads_get_half_the_intra_op_threads(tiny_model):

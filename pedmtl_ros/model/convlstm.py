@@ -102,7 +102,20 @@ class ConvLSTMHead(nn.Module):
         :param gates: ``[N, T, 4 * hidden[0], H / pool, W / pool]``, oldest frame first
         :returns: intention logits ``[N, A, N_I, H, W]`` for the last frame
         """
-        states = [None] * len(self.cells)
+        return self.readout(self.advance(gates))
+
+    def advance(self, gates, states=None):
+        """
+        Run time steps of the recurrence, from zero state or from earlier steps' states.
+
+        Running steps ``1..k`` and then ``k+1..T`` from their states is the same arithmetic as
+        running ``1..T`` at once, so a window's first steps may be computed ahead of time.
+
+        :param gates: ``[N, T', 4 * hidden[0], H / pool, W / pool]``, oldest frame first
+        :param states: each layer's ``(h, c)`` after the steps before (``None``: zeros)
+        :returns: each layer's ``(h, c)``, each ``[N, hidden[l], H / pool, W / pool]``
+        """
+        states = list(states) if states is not None else [None] * len(self.cells)
         for t in range(gates.shape[1]):
             states[0] = self.cells[0].step(gates[:, t], states[0])
             x = states[0][0]
@@ -110,7 +123,16 @@ class ConvLSTMHead(nn.Module):
                 cell = self.cells[index]
                 states[index] = cell.step(cell.input_conv(x), states[index])
                 x = states[index][0]
-        logits = self.out(x)  # [N, A * N_I, H / pool, W / pool]
+        return states
+
+    def readout(self, states):
+        """
+        Turn the last layer's hidden state into intention logits.
+
+        :param states: each layer's ``(h, c)`` after a window's last step
+        :returns: intention logits ``[N, A, N_I, H, W]``
+        """
+        logits = self.out(states[-1][0])  # [N, A * N_I, H / pool, W / pool]
         if self.pool > 1:
             # [N, A * N_I, H / pool, W / pool] -> [N, A * N_I, H, W], each logit over its cells
             logits = logits.repeat_interleave(self.pool, 2).repeat_interleave(self.pool, 3)

@@ -91,6 +91,10 @@ PARAMETERS = {
     'optimize': (True, 'fold batch norm into the convs, run them channels-last, and compute '
                        'the first ConvLSTM projection of each frame once (equal to the '
                        'reference within 1e-4)', None),
+    'lookahead': (True, 'with optimize: once a frame is out, run the next window\'s first '
+                        'T - 1 ConvLSTM steps in the background, so a frame waits for one step '
+                        '(the same arithmetic; the work moves into the idle time between '
+                        'frames)', None),
     'max_image_side': (8192, 'largest accepted image width or height', (1, 65536)),
     'warn_throttle_s': (5.0, 'seconds between repeated warnings of one kind', (0.0, 3600.0)),
     'stale_after_s': (1.0, 'seconds without input before diagnostics report stale input',
@@ -211,7 +215,8 @@ class DetectorNode(Node):
                 f'training rate {loaded["fps"]}: the intention window changes meaning')
         self.engine = StreamingEngine(loaded['model'], p['device'], p['conf_threshold'],
                                       p['nms_threshold'], p['intent_threshold'],
-                                      optimize=p['optimize'])
+                                      optimize=p['optimize'],
+                                      lookahead=p['optimize'] and p['lookahead'])
         self.sampler = FrameSampler(self.fps)
         self.tracker = IoUTracker()
         self.camera_info = None
