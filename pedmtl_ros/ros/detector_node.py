@@ -91,7 +91,7 @@ PARAMETERS = {
     'optimize': (True, 'fold batch norm into the convs, run them channels-last, and compute '
                        'the first ConvLSTM projection of each frame once (equal to the '
                        'reference within 1e-4)', None),
-    'lookahead': (True, 'with optimize: once a frame is out, run the next window\'s first '
+    'lookahead': (True, "with optimize: once a frame is out, run the next window's first "
                         'T - 1 ConvLSTM steps in the background, so a frame waits for one step '
                         '(the same arithmetic; the work moves into the idle time between '
                         'frames)', None),
