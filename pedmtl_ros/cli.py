@@ -343,9 +343,10 @@ def cmd_soak(args):
     :returns: 0 when every bar held, 1 when one failed
     """
     from pedmtl_ros.ros.demo import format_summary
-    from pedmtl_ros.ros.soak import run_soak
+    from pedmtl_ros.ros.soak import parse_node_params, run_soak
     summary = run_soak(args.bag, args.out, args.seconds, args.rate, args.warmup,
-                       args.checkpoint, annotated=args.annotated)
+                       args.checkpoint, annotated=args.annotated,
+                       node_params=parse_node_params(args.param))
     print(format_summary(summary, 'soak summary'))
     print(f'wrote {Path(args.out) / "soak.json"} and {Path(args.out) / "soak.png"}')
     return 0 if summary['passed'] else 1
@@ -531,6 +532,8 @@ def build_parser():
     soak.add_argument('--checkpoint', help='default: the shipped demo weights')
     soak.add_argument('--annotated', action='store_true',
                       help='also subscribe to /pedestrians/image_annotated, as RViz would')
+    soak.add_argument('--param', action='append', default=[], metavar='NAME:=VALUE',
+                      help='a detector_node parameter, e.g. lookahead:=false (repeatable)')
     soak.set_defaults(func=cmd_soak)
 
     bench = verbs.add_parser('bench', help='latency of single shot against sequential')

@@ -12,8 +12,8 @@ from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.data.bags import write_frames_bag
 from pedmtl_ros.model.multitask import MultitaskNet
 from pedmtl_ros.ros.demo import node_environment
-from pedmtl_ros.ros.soak import (latency_drift, per_second, plot_soak, rss_growth, rss_mb,
-                                 summarize)
+from pedmtl_ros.ros.soak import (latency_drift, parse_node_params, per_second, plot_soak,
+                                 rss_growth, rss_mb, summarize)
 import pytest
 from ros_harness import INSTALL, ros_env
 import torch
@@ -142,7 +142,8 @@ def test_run_soak_streams_through_the_node(tmp_path):
     out = tmp_path / 'out'
     done = subprocess.run(
         [str(PEDMTL), 'soak', str(bag), '--seconds', '6', '--rate', '30', '--warmup', '1',
-         '--checkpoint', str(checkpoint), '--out', str(out), '--annotated'],
+         '--checkpoint', str(checkpoint), '--out', str(out), '--annotated',
+         '--param', 'lookahead:=false'],
         env=node_environment(ros_env(30 + os.getpid() % 10)), capture_output=True, text=True,
         timeout=180)
     assert (out / 'soak.json').is_file(), done.stdout + done.stderr
@@ -150,6 +151,7 @@ def test_run_soak_streams_through_the_node(tmp_path):
     summary = record['summary']
     assert done.returncode == (0 if summary['passed'] else 1), done.stdout + done.stderr
     assert summary['node_exit_code'] == 0 and summary['node_alive_at_end']
+    assert summary['node_params'] == {'lookahead': 'false'}  # the node took it
     assert summary['images_sent'] == pytest.approx(180, abs=3)
     assert summary['clouds_received'] > 30  # sampled at 10 fps for 6 s
     # the viewer's subscription makes the node annotate and publish its frames too
@@ -160,3 +162,12 @@ def test_run_soak_streams_through_the_node(tmp_path):
     assert any(v and v > 0 for v in record['per_second']['processing_ms'])
     assert all(v > 50 for v in record['per_second']['rss_mb'])
     assert (out / 'soak.png').is_file()
+
+
+def test_parse_node_params_keeps_values_verbatim_and_rejects_bare_names():
+    assert parse_node_params(['lookahead:=false', ' conf_threshold :=0.3']) == {
+        'lookahead': 'false', 'conf_threshold': '0.3'}
+    with pytest.raises(ValueError, match="'lookahead' is not NAME:=VALUE"):
+        parse_node_params(['lookahead'])
+    with pytest.raises(ValueError, match='is not NAME:=VALUE'):
+        parse_node_params([':=1'])

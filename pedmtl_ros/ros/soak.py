@@ -139,8 +139,25 @@ def _image_messages(bag):
     return images[0].topic, kind, [deserialize_message(raw, kind) for raw in data]
 
 
+def parse_node_params(items):
+    """
+    Read ``NAME:=VALUE`` node parameters, as ``ros2 run ... -p`` takes them.
+
+    :param items: strings such as ``lookahead:=false``
+    :returns: ``{name: value}``, the values verbatim (the node parses them)
+    :raises ValueError: for an item without ``:=`` or with an empty name
+    """
+    params = {}
+    for item in items:
+        name, sep, value = item.partition(':=')
+        if not sep or not name.strip():
+            raise ValueError(f'node parameter {item!r} is not NAME:=VALUE')
+        params[name.strip()] = value
+    return params
+
+
 def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoint=None,
-             startup_s=90.0, log=print, annotated=False):
+             startup_s=90.0, log=print, annotated=False, node_params=None):
     """
     Run the soak and write ``soak.json`` and ``soak.png``.
 
@@ -154,6 +171,8 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     :param log: where a line per minute goes
     :param annotated: also subscribe to ``/pedestrians/image_annotated`` (reliable, depth 10),
         as a viewer such as RViz does, and count the images in ``annotated_images_received``
+    :param node_params: further ``{name: value}`` node parameters (``-p name:=value``),
+        recorded in the summary as ``node_params``
     :returns: the summary dict (also in ``soak.json``); ``passed`` says whether all bars held
     :raises InputError: when the bag has no images or the node does not start
     """
@@ -164,6 +183,7 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     params = {'transport': 'compressed' if kind is CompressedImage else 'raw'}
     if checkpoint:
         params['checkpoint'] = checkpoint
+    params.update(node_params or {})
     process, node_log = launch_node(params)
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -234,7 +254,8 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
         rclpy.shutdown(context=context)
     summary = summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s,
                         diagnostics, processing)
-    summary.update(node_alive_at_end=alive, node_exit_code=process.returncode)
+    summary.update(node_alive_at_end=alive, node_exit_code=process.returncode,
+                   node_params=dict(node_params or {}))
     if annotated:
         summary['annotated_images_received'] = viewed[0]
     summary['passed'] = bool(summary['rss_ok'] and summary['latency_ok'] and alive and
