@@ -298,6 +298,12 @@ class StreamingEngine:
         :raises ValueError: when the image is not ``[H, W, 3]`` uint8
         """
         timings = {}
+        if self._ahead is not None:
+            # a frame that comes before the steps ahead are done waits for them first: run
+            # beside them, the trunk's threads and theirs would oversubscribe the cores
+            start = time.perf_counter()
+            self._ahead.result()
+            timings['ahead_wait'] = (start, time.perf_counter())
         with torch.inference_mode():
             start = time.perf_counter()
             x = preprocess(image, self.detector.input_size, self.device)

@@ -186,7 +186,8 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     params.update(node_params or {})
     process, node_log = launch_node(params)
     context = rclpy.Context()
-    rclpy.init(context=context)
+    # not this command line: rcl would take its --param NAME:=VALUE for remap rules
+    rclpy.init(args=[], context=context)
     node = rclpy.create_node('pedmtl_soak', context=context)
     executor = rclpy.executors.SingleThreadedExecutor(context=context)
     executor.add_node(node)
