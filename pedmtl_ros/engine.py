@@ -201,11 +201,13 @@ class StreamingEngine:
         self.pool = ThreadPoolExecutor(2, thread_name_prefix='pedmtl-head',
                                        initializer=torch.set_num_threads,
                                        initargs=(self.head_threads,)) if parallel else None
-        # the next window's first T - 1 steps run here, with all the caller's threads
+        # the next window's first T - 1 steps run here, with a head's share of the threads:
+        # its small convolutions gain little from more, and the rest stay free for the
+        # middleware and the camera between frames
         self.lookahead = lookahead
         self.ahead_pool = ThreadPoolExecutor(1, thread_name_prefix='pedmtl-ahead',
                                              initializer=torch.set_num_threads,
-                                             initargs=(torch.get_num_threads(),)) \
+                                             initargs=(self.head_threads,)) \
             if lookahead else None
         self._ahead = None  # the future of those steps' states, for the next frame
         self._ahead_span = None  # the (start, end) of the steps the current frame used
