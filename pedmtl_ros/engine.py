@@ -8,7 +8,7 @@ pedestrian takes the intention of its own grid cell and anchor. Until ``T`` fram
 buffered, intention is unknown. No ROS here.
 """
 
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait as futures_wait
 from dataclasses import dataclass
 import math
 import time
@@ -303,8 +303,9 @@ class StreamingEngine:
         if self._ahead is not None:
             # a frame that comes before the steps ahead are done waits for them first: run
             # beside them, the trunk's threads and theirs would oversubscribe the cores
+            # (a failure of theirs is raised once, by the intention stage that uses them)
             start = time.perf_counter()
-            self._ahead.result()
+            futures_wait([self._ahead])
             timings['ahead_wait'] = (start, time.perf_counter())
         with torch.inference_mode():
             start = time.perf_counter()

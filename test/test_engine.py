@@ -204,6 +204,25 @@ def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model)
         StreamingEngine(tiny_model, lookahead=True)
 
 
+def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch):
+    kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'optimize': True, 'lookahead': True}
+    frames = _frames(6)
+    with StreamingEngine(tiny_model, **kwargs) as engine:
+        for frame in frames[:3]:  # T - 1 frames: the next window's steps are scheduled
+            engine.process(frame)
+
+        def broken(prefix):
+            raise RuntimeError('steps ahead failed')
+        engine._drop_ahead()
+        monkeypatch.setattr(engine, '_advance', broken)
+        engine._schedule_ahead()
+        with pytest.raises(RuntimeError, match='steps ahead failed'):
+            engine.process(frames[3])
+        monkeypatch.undo()
+        # the failed steps are gone: the next frame computes its whole window
+        assert engine.process(frames[4]).intent_ready
+
+
 def test_engine_head_threads_get_half_the_intra_op_threads(tiny_model):
     before = torch.get_num_threads()
     torch.set_num_threads(4)
