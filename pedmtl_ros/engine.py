@@ -214,10 +214,10 @@ class StreamingEngine:
 
     def reset(self):
         """Empty the ring buffer: intention is unknown until it refills."""
+        self._drop_ahead()  # first: the steps ahead read the ring
         self.ring.reset()
         if self.gates is not None:
             self.gates.reset()
-        self._drop_ahead()
 
     def close(self):
         """Stop the head threads."""
@@ -273,12 +273,14 @@ class StreamingEngine:
         steps = self.gates.capacity - 1
         if steps < 1 or len(self.gates) < steps:
             return
-        prefix = self.gates.newest(steps).unsqueeze(0)  # [1, T - 1, 4 * hidden, H', W']
-        self._ahead = self.ahead_pool.submit(self._advance, prefix)
+        self._ahead = self.ahead_pool.submit(self._advance, steps)
 
-    def _advance(self, prefix):
+    def _advance(self, steps):
+        # reading the ring here, off the latency path, is safe: the next frame waits for this
+        # job before it pushes, and reset waits for it before it empties the ring
         with torch.inference_mode():
             start = time.perf_counter()
+            prefix = self.gates.newest(steps).unsqueeze(0)  # [1, T - 1, 4 * hidden, H', W']
             states = self.model.intent.advance(prefix)
             return states, (start, time.perf_counter())
 

@@ -211,7 +211,7 @@ def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch):
         for frame in frames[:3]:  # T - 1 frames: the next window's steps are scheduled
             engine.process(frame)
 
-        def broken(prefix):
+        def broken(steps):
             raise RuntimeError('steps ahead failed')
         engine._drop_ahead()
         monkeypatch.setattr(engine, '_advance', broken)
