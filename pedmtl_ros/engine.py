@@ -82,6 +82,21 @@ class FeatureRing:
             return self.data
         return torch.cat([self.data[self.next:], self.data[:self.next]])
 
+    def newest_slots(self, count):
+        """
+        Name the slots of the newest frames, oldest of them first.
+
+        The slots hold those frames until ``capacity - count`` more are pushed.
+
+        :param count: how many (at most ``len(self)``)
+        :returns: ``[count]`` int64 slot indices into :attr:`data`, on its device
+        :raises ValueError: when fewer frames are buffered
+        """
+        if not 0 <= count <= len(self):
+            raise ValueError(f'{count} frames asked of a ring holding {len(self)}')
+        index = (self.next - count + torch.arange(count)) % self.capacity
+        return index.to(self.data.device)
+
     def newest(self, count):
         """
         Return the newest frames, oldest of them first, as a copy.
@@ -90,10 +105,7 @@ class FeatureRing:
         :returns: ``[count, C, H, W]``, owned by the caller (later pushes do not change it)
         :raises ValueError: when fewer frames are buffered
         """
-        if not 0 <= count <= len(self):
-            raise ValueError(f'{count} frames asked of a ring holding {len(self)}')
-        index = (self.next - count + torch.arange(count)) % self.capacity
-        return self.data[index.to(self.data.device)]
+        return self.data[self.newest_slots(count)]
 
     def reset(self):
         """Forget every buffered frame."""
@@ -163,8 +175,10 @@ class StreamingEngine:
         :param lookahead: with ``optimize``, once a frame's result is out, run the next
             window's first ``T - 1`` ConvLSTM steps (its frames are all in) in a background
             thread, so the next frame waits for one step instead of ``T``. The arithmetic is
-            the same; the work moves between frames, off the latency path, and needs the
-            idle time between them (at the weights' frame rate)
+            the same; the work moves between frames, off the latency path, when there is idle
+            time between them (at the weights' frame rate). A frame that comes before those
+            steps are done runs its trunk beside them, in a head thread (with ``parallel``),
+            and only its intention step waits for them
         :raises ValueError: for a bad device or threshold, or ``lookahead`` without
             ``optimize``
         """
@@ -211,6 +225,7 @@ class StreamingEngine:
             if lookahead else None
         self._ahead = None  # the future of those steps' states, for the next frame
         self._ahead_span = None  # the (start, end) of the steps the current frame used
+        self._ahead_wait = None  # the (start, end) of the current frame's wait for them
 
     def reset(self):
         """Empty the ring buffer: intention is unknown until it refills."""
@@ -258,12 +273,20 @@ class StreamingEngine:
     def _intent_from_gates(self, tap):
         # the new frame's input projection, once; the window's older ones are in the ring
         head = self.model.intent
-        self.gates.push(head.input_gates(tap)[0])
+        gates = head.input_gates(tap)[0]
         ahead, self._ahead = self._ahead, None
+        if ahead is not None and not ahead.done():
+            # the trunk ran beside the steps ahead: the ring takes this frame only after
+            # they are done (they read it), and the one step needs their states
+            start = time.perf_counter()
+            futures_wait([ahead])
+            self._ahead_wait = (start, time.perf_counter())
+        self.gates.push(gates)
         if not self.gates.full:
             return None
         if ahead is not None:
             # the window's first T - 1 steps ran after the last frame: only this one is left
+            # (a failure of theirs is raised here, once, after this frame entered the ring)
             states, self._ahead_span = ahead.result()
             newest = self.gates.newest(1).unsqueeze(0)  # [1, 1, 4 * hidden, H', W']
             return head.readout(head.advance(newest, states))
@@ -273,14 +296,14 @@ class StreamingEngine:
         steps = self.gates.capacity - 1
         if steps < 1 or len(self.gates) < steps:
             return
-        self._ahead = self.ahead_pool.submit(self._advance, steps)
+        # the slots are named now and read in the job, off the latency path: the next push
+        # waits for the job (``_intent_from_gates``), and reset drops it before emptying
+        self._ahead = self.ahead_pool.submit(self._advance, self.gates.newest_slots(steps))
 
-    def _advance(self, steps):
-        # reading the ring here, off the latency path, is safe: the next frame waits for this
-        # job before it pushes, and reset waits for it before it empties the ring
+    def _advance(self, slots):
         with torch.inference_mode():
             start = time.perf_counter()
-            prefix = self.gates.newest(steps).unsqueeze(0)  # [1, T - 1, 4 * hidden, H', W']
+            prefix = self.gates.data[slots].unsqueeze(0)  # [1, T - 1, 4 * hidden, H', W']
             states = self.model.intent.advance(prefix)
             return states, (start, time.perf_counter())
 
@@ -293,22 +316,7 @@ class StreamingEngine:
         """
         return None if self._ahead is None else self._ahead.result()[1]
 
-    def process(self, image):
-        """
-        Process one frame.
-
-        :param image: ``[H, W, 3]`` uint8 RGB, any size (boxes come back in its pixels)
-        :returns: a :class:`FrameResult`
-        :raises ValueError: when the image is not ``[H, W, 3]`` uint8
-        """
-        timings = {}
-        if self._ahead is not None:
-            # a frame that comes before the steps ahead are done waits for them first: run
-            # beside them, the trunk's threads and theirs would oversubscribe the cores
-            # (a failure of theirs is raised once, by the intention stage that uses them)
-            start = time.perf_counter()
-            futures_wait([self._ahead])
-            timings['ahead_wait'] = (start, time.perf_counter())
+    def _trunk(self, image, timings):
         with torch.inference_mode():
             start = time.perf_counter()
             x = preprocess(image, self.detector.input_size, self.device)
@@ -319,6 +327,32 @@ class StreamingEngine:
             timings['trunk'] = (start, time.perf_counter())
             ready = self.ring.full
             window = self.ring.ordered() if ready and not self.optimize else None
+        return tap, cache, ready, window
+
+    def process(self, image):
+        """
+        Process one frame.
+
+        :param image: ``[H, W, 3]`` uint8 RGB, any size (boxes come back in its pixels)
+        :returns: a :class:`FrameResult`
+        :raises ValueError: when the image is not ``[H, W, 3]`` uint8
+        """
+        timings = {}
+        if self._ahead is not None and not self._ahead.done():
+            if self.pool is not None:
+                # the steps ahead run on a head's share of the threads: the trunk takes the
+                # other share, in a head thread, beside them instead of after them, and the
+                # intention stage waits for them before its one step
+                trunk = self.pool.submit(self._trunk, image, timings)
+                tap, cache, ready, window = trunk.result()
+            else:
+                # serial heads: no other share of threads for the trunk, so it waits
+                start = time.perf_counter()
+                futures_wait([self._ahead])
+                timings['ahead_wait'] = (start, time.perf_counter())
+                tap, cache, ready, window = self._trunk(image, timings)
+        else:
+            tap, cache, ready, window = self._trunk(image, timings)
         jobs = [('detector', self.detector.rest, cache)]
         if self.optimize:
             jobs.append(('intent', self._intent_from_gates, tap))
@@ -332,6 +366,8 @@ class StreamingEngine:
             outputs = [self._timed(name, timings, fn, arg) for name, fn, arg in jobs]
         if self._ahead_span is not None:
             timings['ahead'], self._ahead_span = self._ahead_span, None  # ran before this frame
+        if self._ahead_wait is not None:
+            timings['ahead_wait'], self._ahead_wait = self._ahead_wait, None
         with torch.inference_mode():
             start = time.perf_counter()
             detections = detections_from_raw(outputs[0], self.detector, image.shape[:2],

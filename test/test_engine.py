@@ -41,6 +41,7 @@ def test_feature_ring_newest_is_a_copy_in_order():
         ring.push(torch.full((1, 1, 1), float(value)))
     newest = ring.newest(2)
     assert newest.flatten().tolist() == [2.0, 3.0]
+    assert ring.newest_slots(2).tolist() == [2, 0]  # where 2 and 3 lie
     ring.push(torch.full((1, 1, 1), 9.0))  # overwrites 1 in place; the copy keeps its values
     assert newest.flatten().tolist() == [2.0, 3.0] and ring.newest(1).item() == 9.0
     with pytest.raises(ValueError, match='4 frames asked of a ring holding 3'):
@@ -221,6 +222,56 @@ def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch):
         monkeypatch.undo()
         # the failed steps are gone: the next frame computes its whole window
         assert engine.process(frames[4]).intent_ready
+
+
+@pytest.mark.parametrize('parallel', [True, False])
+def test_engine_lookahead_runs_the_trunk_beside_unfinished_steps(tiny_model, monkeypatch,
+                                                                 parallel):
+    kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
+              'optimize': True, 'parallel': parallel}
+    t = tiny_model.config.seq_len
+    frames = _frames(t + 2)
+    with StreamingEngine(tiny_model, **kwargs) as whole, \
+            StreamingEngine(tiny_model, lookahead=True, **kwargs) as ahead:
+        for frame in frames[:t]:
+            whole.process(frame)
+            ahead.process(frame)
+        ahead.wait_ahead()
+        advance, trunk = ahead.model.intent.advance, ahead.detector.trunk
+        threads = []
+
+        def slow_advance(gates, states=None):
+            if gates.shape[1] > 1:  # the steps ahead, not the frame's own step
+                threading.Event().wait(0.3)
+            return advance(gates, states)
+
+        def named_trunk(x):
+            threads.append(threading.current_thread().name)
+            return trunk(x)
+        monkeypatch.setattr(ahead.model.intent, 'advance', slow_advance)
+        monkeypatch.setattr(ahead.detector, 'trunk', named_trunk)
+        ahead._drop_ahead()
+        ahead._schedule_ahead()  # slow steps ahead, under way when the frame comes
+        a, b = whole.process(frames[t]), ahead.process(frames[t])
+        steps_end = b.timings['ahead'][1]
+        if parallel:
+            # the trunk ran in a head thread while the steps ran; the intention stage waited
+            assert threads[0].startswith('pedmtl-head') and b.timings['trunk'][1] < steps_end
+            assert b.timings['ahead_wait'][0] < steps_end <= b.timings['ahead_wait'][1]
+            assert b.timings['ahead_wait'][1] <= b.timings['intent'][1]
+        else:
+            # serial heads: the trunk, in the caller's thread, waited for the steps
+            assert threads == [threading.current_thread().name]
+            assert steps_end <= b.timings['ahead_wait'][1] <= b.timings['trunk'][0]
+        got = {p.cell: p.p_cross for p in b.pedestrians}
+        want = {p.cell: p.p_cross for p in a.pedestrians}
+        assert got.keys() == want.keys() and want
+        assert max(abs(got[c] - want[c]) for c in want) < 1e-5
+        # a frame after finished steps runs its trunk in the caller's thread, with no wait
+        ahead.wait_ahead()
+        whole.process(frames[t + 1])
+        c = ahead.process(frames[t + 1])
+        assert threads[-1] == threading.current_thread().name and 'ahead_wait' not in c.timings
 
 
 def test_engine_head_threads_get_half_the_intra_op_threads(tiny_model):
