@@ -16,7 +16,8 @@ for each pedestrian count:
   ConvLSTM steps in the background once a frame's result is out (``lookahead``). Its time is
   a frame's latency when the frame arrives after those steps are done (the bench waits for
   them, untimed, before the next variant runs); their own time is the ``ahead`` stage, work
-  moved off the latency path, not removed;
+  moved off the latency path, not removed. With frames back to back (``stream_fps``) the
+  next frame's trunk runs beside those steps, on the other share of the threads;
 - **sequential**: the detector, then per pedestrian a VGG16 crop encoding and the ConvLSTM and
   box LSTM over its cached window (per-track caches, as a streaming port would keep).
 
@@ -128,6 +129,27 @@ def _boxes(count, size, rng):
     return np.stack([x, y, x + 30, y + 80], axis=1)
 
 
+def _stream_fps(engines, next_frame, frames, blocks, sync):
+    # frames back to back, each one as soon as the last result is out, as from a camera faster
+    # than the engine; the lookahead engine's last background steps are counted. Blocks of
+    # each engine alternate, and each engine's figure is its median block
+    rounds = {name: [] for name in engines}
+    for engine in engines.values():
+        engine.wait_ahead()
+    for _ in range(blocks):
+        for name, engine in engines.items():
+            sync()
+            start = time.perf_counter()
+            for _ in range(frames):
+                engine.process(next_frame())
+            engine.wait_ahead()
+            sync()
+            rounds[name].append(frames / (time.perf_counter() - start))
+    fps = {name: float(np.median(values)) for name, values in rounds.items()}
+    fps.update(frames=frames, rounds_fps=rounds)
+    return fps
+
+
 def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats=5, warmup=2,
               seed=0, vgg_divisor=1, checkpoint=None, log=print):
     """
@@ -146,7 +168,10 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
         single-shot engine sees ``peds`` pedestrians a frame (:func:`scene_region`); a
         row's ``postprocess_ms`` is the optimized engine's median for decode, NMS,
         association and records, the only stage that depends on the count; its
-        ``rounds_ms`` holds every timed round of each variant (and of ``postprocess``)
+        ``rounds_ms`` holds every timed round of each variant (and of ``postprocess``);
+        ``stream_fps`` the optimized and lookahead engines' throughput with frames back to
+        back (at the last count): the median of three alternating blocks of ``2 T`` frames
+        each (``frames``; every block's figure in ``rounds_fps``)
     """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -265,6 +290,9 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             f'{row["single_shot_ms"]:.1f} ms (serial {row["single_shot_serial_ms"]:.1f}, '
             f'optimized {row["single_shot_optimized_ms"]:.1f}, lookahead '
             f'{row["single_shot_lookahead_ms"]:.1f}), sequential {row["sequential_ms"]:.1f} ms')
+    throughput = _stream_fps({'single_shot_optimized': optimized,
+                              'single_shot_lookahead': lookahead},
+                             next_frame, 2 * model.config.seq_len, 3, sync) if results else None
     for engine in engines:
         engine.close()
     crop_ms = None
@@ -285,7 +313,7 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     return {'config': model.config.name, 'device': str(device),
             'threads': torch.get_num_threads(), 'repeats': repeats,
             'sequential_backbone': sequential.name, 'results': results,
-            'vgg16_crop_ms': crop_ms,
+            'vgg16_crop_ms': crop_ms, 'stream_fps': throughput,
             # medians over every timed frame; in parallel engines detector and intent overlap
             'stages_ms': {name: {stage: float(np.median(v)) for stage, v in found.items()}
                           for name, found in stages.items()},
@@ -332,6 +360,13 @@ def format_table(result):
                      f'{r["single_shot_optimized_ms"]:.1f} | {ratio:.2f} | '
                      f'{r["single_shot_lookahead_ms"]:.1f} | {ahead:.2f} | '
                      f'{r["sequential_ms"]:.1f} |')
+    stream = result.get('stream_fps')
+    if stream:
+        lines.append('')
+        blocks = len(stream['rounds_fps']['single_shot_optimized'])
+        lines.append(f'back to back (median of {blocks} blocks of {stream["frames"]} frames): '
+                     f'optimized single shot {stream["single_shot_optimized"]:.1f} fps, '
+                     f'lookahead {stream["single_shot_lookahead"]:.1f} fps')
     return '\n'.join(lines)
 
 
