@@ -18,6 +18,8 @@ from pedmtl_ros.inference import detections_from_raw, preprocess, resolve_device
 from pedmtl_ros.model.multitask import associate, intention_probs
 import torch
 
+COST_RATE = 0.2  # how fast the running means of stage times follow the last frames
+
 
 class FeatureRing:
     """A fixed-capacity ring of feature maps, preallocated on the device."""
@@ -223,9 +225,20 @@ class StreamingEngine:
                                              initializer=torch.set_num_threads,
                                              initargs=(self.head_threads,)) \
             if lookahead else None
+        # a frame that comes while those steps still run may run its trunk here, on the other
+        # share of the threads, beside them (one thread of its own, so that one heap arena
+        # grows to the trunk's working memory, once, in warm_up)
+        self.trunk_pool = ThreadPoolExecutor(1, thread_name_prefix='pedmtl-trunk',
+                                             initializer=torch.set_num_threads,
+                                             initargs=(self.head_threads,)) \
+            if lookahead and parallel else None
         self._ahead = None  # the future of those steps' states, for the next frame
+        self._ahead_started = None  # when they were submitted, in perf_counter seconds
         self._ahead_span = None  # the (start, end) of the steps the current frame used
         self._ahead_wait = None  # the (start, end) of the current frame's wait for them
+        # running means of the trunk on all threads, the trunk beside the steps ahead, and
+        # those steps, in seconds: whether a frame waits for the steps or runs beside them
+        self.costs = {'trunk': None, 'trunk_beside': None, 'ahead': None}
 
     def reset(self):
         """Empty the ring buffer: intention is unknown until it refills."""
@@ -237,7 +250,7 @@ class StreamingEngine:
     def close(self):
         """Stop the head threads."""
         self._drop_ahead()
-        for name in ('pool', 'ahead_pool'):
+        for name in ('pool', 'ahead_pool', 'trunk_pool'):
             if getattr(self, name) is not None:
                 getattr(self, name).shutdown(wait=True)
                 setattr(self, name, None)
@@ -298,6 +311,7 @@ class StreamingEngine:
             return
         # the slots are named now and read in the job, off the latency path: the next push
         # waits for the job (``_intent_from_gates``), and reset drops it before emptying
+        self._ahead_started = time.perf_counter()
         self._ahead = self.ahead_pool.submit(self._advance, self.gates.newest_slots(steps))
 
     def _advance(self, slots):
@@ -315,6 +329,36 @@ class StreamingEngine:
             none are under way
         """
         return None if self._ahead is None else self._ahead.result()[1]
+
+    def _learn(self, name, span):
+        seconds, mean = span[1] - span[0], self.costs[name]
+        self.costs[name] = seconds if mean is None else mean + COST_RATE * (seconds - mean)
+
+    def _trunk_beside_pays(self):
+        # beside the steps, the trunk has half the threads: that costs about its own time
+        # again, until measured. It pays when the steps have longer than that still to run
+        if self.trunk_pool is None or None in (self.costs['trunk'], self.costs['ahead']):
+            return False
+        trunk, beside = self.costs['trunk'], self.costs['trunk_beside']
+        slower = (2.0 * trunk if beside is None else beside) - trunk
+        left = self.costs['ahead'] - (time.perf_counter() - self._ahead_started)
+        return left > slower
+
+    def warm_up(self):
+        """
+        Run a window of blank frames through every path a frame may take, then reset.
+
+        The first frames of each thread allocate its working memory and oneDNN's kernels;
+        here they do so before the camera's first frame, and the resident set stays flat after.
+        """
+        height, width = self.detector.input_size
+        frame = torch.zeros((height, width, 3), dtype=torch.uint8).numpy()
+        for _ in range(self.ring.capacity + 1):
+            self.process(frame)
+            self.wait_ahead()
+        if self.trunk_pool is not None:
+            self.trunk_pool.submit(self._trunk, frame, {}).result()
+        self.reset()
 
     def _trunk(self, image, timings):
         with torch.inference_mode():
@@ -338,21 +382,22 @@ class StreamingEngine:
         :raises ValueError: when the image is not ``[H, W, 3]`` uint8
         """
         timings = {}
+        beside = False
         if self._ahead is not None and not self._ahead.done():
-            if self.pool is not None:
+            beside = self._trunk_beside_pays()
+            if beside:
                 # the steps ahead run on a head's share of the threads: the trunk takes the
-                # other share, in a head thread, beside them instead of after them, and the
-                # intention stage waits for them before its one step
-                trunk = self.pool.submit(self._trunk, image, timings)
+                # other share beside them, and the intention stage waits for them before its
+                # one step
+                trunk = self.trunk_pool.submit(self._trunk, image, timings)
                 tap, cache, ready, window = trunk.result()
             else:
-                # serial heads: no other share of threads for the trunk, so it waits
                 start = time.perf_counter()
                 futures_wait([self._ahead])
                 timings['ahead_wait'] = (start, time.perf_counter())
-                tap, cache, ready, window = self._trunk(image, timings)
-        else:
+        if not beside:
             tap, cache, ready, window = self._trunk(image, timings)
+        self._learn('trunk_beside' if beside else 'trunk', timings['trunk'])
         jobs = [('detector', self.detector.rest, cache)]
         if self.optimize:
             jobs.append(('intent', self._intent_from_gates, tap))
@@ -366,6 +411,7 @@ class StreamingEngine:
             outputs = [self._timed(name, timings, fn, arg) for name, fn, arg in jobs]
         if self._ahead_span is not None:
             timings['ahead'], self._ahead_span = self._ahead_span, None  # ran before this frame
+            self._learn('ahead', timings['ahead'])
         if self._ahead_wait is not None:
             timings['ahead_wait'], self._ahead_wait = self._ahead_wait, None
         with torch.inference_mode():

@@ -224,11 +224,11 @@ def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch):
         assert engine.process(frames[4]).intent_ready
 
 
-@pytest.mark.parametrize('parallel', [True, False])
-def test_engine_lookahead_runs_the_trunk_beside_unfinished_steps(tiny_model, monkeypatch,
-                                                                 parallel):
+@pytest.mark.parametrize('case', ['beside', 'almost_done', 'serial'])
+def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_model, monkeypatch,
+                                                                       case):
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
-              'optimize': True, 'parallel': parallel}
+              'optimize': True, 'parallel': case != 'serial'}
     t = tiny_model.config.seq_len
     frames = _frames(t + 2)
     with StreamingEngine(tiny_model, **kwargs) as whole, \
@@ -237,6 +237,8 @@ def test_engine_lookahead_runs_the_trunk_beside_unfinished_steps(tiny_model, mon
             whole.process(frame)
             ahead.process(frame)
         ahead.wait_ahead()
+        assert None not in (ahead.costs['trunk'], ahead.costs['ahead'])
+        assert ahead.costs['trunk_beside'] is None  # every frame came after the steps
         advance, trunk = ahead.model.intent.advance, ahead.detector.trunk
         threads = []
 
@@ -250,19 +252,23 @@ def test_engine_lookahead_runs_the_trunk_beside_unfinished_steps(tiny_model, mon
             return trunk(x)
         monkeypatch.setattr(ahead.model.intent, 'advance', slow_advance)
         monkeypatch.setattr(ahead.detector, 'trunk', named_trunk)
+        # the steps usually take 10 s (beside pays) or as long as they have already run
+        ahead.costs['ahead'] = 10.0 if case == 'beside' else 0.0
         ahead._drop_ahead()
         ahead._schedule_ahead()  # slow steps ahead, under way when the frame comes
         a, b = whole.process(frames[t]), ahead.process(frames[t])
         steps_end = b.timings['ahead'][1]
-        if parallel:
-            # the trunk ran in a head thread while the steps ran; the intention stage waited
-            assert threads[0].startswith('pedmtl-head') and b.timings['trunk'][1] < steps_end
+        if case == 'beside':
+            # the trunk ran in its own thread while the steps ran; the intention stage waited
+            assert threads == ['pedmtl-trunk_0'] and b.timings['trunk'][1] < steps_end
             assert b.timings['ahead_wait'][0] < steps_end <= b.timings['ahead_wait'][1]
             assert b.timings['ahead_wait'][1] <= b.timings['intent'][1]
+            assert ahead.costs['trunk_beside'] == b.timings['trunk'][1] - b.timings['trunk'][0]
         else:
-            # serial heads: the trunk, in the caller's thread, waited for the steps
+            # the steps were about done, or no other share of threads: the trunk waited
             assert threads == [threading.current_thread().name]
             assert steps_end <= b.timings['ahead_wait'][1] <= b.timings['trunk'][0]
+            assert ahead.costs['trunk_beside'] is None
         got = {p.cell: p.p_cross for p in b.pedestrians}
         want = {p.cell: p.p_cross for p in a.pedestrians}
         assert got.keys() == want.keys() and want
@@ -272,6 +278,33 @@ def test_engine_lookahead_runs_the_trunk_beside_unfinished_steps(tiny_model, mon
         whole.process(frames[t + 1])
         c = ahead.process(frames[t + 1])
         assert threads[-1] == threading.current_thread().name and 'ahead_wait' not in c.timings
+
+
+def test_engine_warm_up_runs_every_path_and_changes_nothing(tiny_model, monkeypatch):
+    kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
+              'optimize': True, 'lookahead': True}
+    frames = _frames(tiny_model.config.seq_len + 1)
+    with StreamingEngine(tiny_model, **kwargs) as cold, \
+            StreamingEngine(tiny_model, **kwargs) as warm:
+        trunk, threads = warm.detector.trunk, set()
+
+        def named_trunk(x):
+            threads.add(threading.current_thread().name)
+            return trunk(x)
+        monkeypatch.setattr(warm.detector, 'trunk', named_trunk)
+        warm.warm_up()
+        # the caller's thread and the trunk's own thread ran it; the ring is empty again
+        assert threads == {threading.current_thread().name, 'pedmtl-trunk_0'}
+        assert len(warm.ring) == 0 and len(warm.gates) == 0 and warm._ahead is None
+        assert None not in (warm.costs['trunk'], warm.costs['ahead'])
+        for frame in frames:
+            a, b = cold.process(frame), warm.process(frame)
+            assert a.buffer_fill == b.buffer_fill and a.intent_ready == b.intent_ready
+            got = sorted((p.cell, p.p_cross) for p in b.pedestrians)
+            want = sorted((p.cell, p.p_cross) for p in a.pedestrians)
+            assert [c for c, _ in got] == [c for c, _ in want]
+            assert np.allclose([v for _, v in got], [v for _, v in want], atol=1e-6,
+                               equal_nan=True)
 
 
 def test_engine_head_threads_get_half_the_intra_op_threads(tiny_model):

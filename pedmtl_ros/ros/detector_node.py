@@ -217,6 +217,8 @@ class DetectorNode(Node):
                                       p['nms_threshold'], p['intent_threshold'],
                                       optimize=p['optimize'],
                                       lookahead=p['optimize'] and p['lookahead'])
+        # every thread's working memory and kernels now, not at the camera's first frames
+        self.engine.warm_up()
         self.sampler = FrameSampler(self.fps)
         self.tracker = IoUTracker()
         self.camera_info = None
