@@ -350,6 +350,8 @@ class StreamingEngine:
 
         The first frames of each thread allocate its working memory and oneDNN's kernels;
         here they do so before the camera's first frame, and the resident set stays flat after.
+        Call it from the thread that will call :meth:`process`: run from another thread it
+        left the frames measurably slower (the trunk about 30% in one measurement).
         """
         height, width = self.detector.input_size
         frame = torch.zeros((height, width, 3), dtype=torch.uint8).numpy()

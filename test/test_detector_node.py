@@ -123,6 +123,10 @@ def test_detector_node_stamps_fields_unknown_then_known(run):
             assert ((table['intent'] == 0) | (table['intent'] == 1)).all()
             assert ((table['p_cross'] >= 0) & (table['p_cross'] <= 1)).all()
     assert (last['u_max'] > last['u_min']).all() and (last['track_id'] > 0).all()
+    # the engine warmed up (and emptied its window: the first cloud is unknown) before the
+    # node subscribed and said it was ready
+    text = log.read_text()
+    assert -1 < text.find('engine warm in') < text.find('output /pedestrians/intent'), text
     # the bytes between the fields (after ``intent``) are zero, not leftover memory
     padding = INTENT_FIELDS[-2].offset + 1, INTENT_FIELDS[-1].offset
     rows = [bytes(c.data)[i:i + cloud.point_step] for c in harness.clouds

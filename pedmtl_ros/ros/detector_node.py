@@ -217,8 +217,13 @@ class DetectorNode(Node):
                                       p['nms_threshold'], p['intent_threshold'],
                                       optimize=p['optimize'],
                                       lookahead=p['optimize'] and p['lookahead'])
-        # every thread's working memory and kernels now, not at the camera's first frames
-        self.engine.warm_up()
+        # the worker warms the engine up first, from its own thread (see _work), and the
+        # image subscription comes after: no image is taken, or dropped, while it does
+        self._running = True
+        self._warm, self._subscribed = threading.Event(), threading.Event()
+        self._worker = threading.Thread(target=self._work, name='pedmtl-worker', daemon=True)
+        self._worker.start()
+        self._warm.wait()
         self.sampler = FrameSampler(self.fps)
         self.tracker = IoUTracker()
         self.camera_info = None
@@ -261,9 +266,7 @@ class DetectorNode(Node):
         # wake it, so SIGINT/SIGTERM could leave the node running.
         self.create_timer(1.0, self.publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self._running = True
-        self._worker = threading.Thread(target=self._work, name='pedmtl-worker', daemon=True)
-        self._worker.start()
+        self._subscribed.set()
         self.get_logger().info(
             f'{loaded["config"].name} model, window {loaded["config"].seq_len} frames at '
             f'{self.fps:g} fps, input {p["input_topic"]} ({p["transport"]}, '
@@ -306,6 +309,19 @@ class DetectorNode(Node):
             self.get_logger().warning(message)
 
     def _work(self):
+        try:
+            # working memory and kernels now, not at the camera's first frames, and from this
+            # thread: a warm-up run from another one left each frame here about 7 ms slower
+            start = time.monotonic()
+            self.engine.warm_up()
+            self.get_logger().info(f'engine warm in {time.monotonic() - start:.2f} s')
+        except Exception as exc:  # the frames will say what is wrong, throttled
+            self.get_logger().error(f'engine warm-up failed: {exc.__class__.__name__}: {exc}')
+        finally:
+            self._warm.set()
+        self._subscribed.wait()
+        if not self._running:
+            return
         wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, len(self.image_sub.event_handlers),
                                   self.context.handle)
         while self._running:
@@ -485,6 +501,7 @@ class DetectorNode(Node):
     def close(self):
         """Stop the worker and the engine."""
         self._running = False
+        self._subscribed.set()  # a worker still waiting for the subscription ends
         self._worker.join(timeout=5.0)
         self.engine.close()
 
