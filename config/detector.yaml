@@ -37,7 +37,7 @@
     processing_rate: 0.0
     # fold batch norm into the convs and compute the first ConvLSTM projection of each frame once (equal to the reference within 1e-4)
     optimize: true
-    # with optimize: once a frame is out, run the next window's first T - 1 ConvLSTM steps in the background, so a frame waits for one step (the same arithmetic; the work moves into the idle time between frames)
+    # with optimize: once a frame is out, run the next window's first T - 1 ConvLSTM steps in the background, so a frame waits for one step (the same arithmetic; the work moves into the idle time between frames); a frame that comes while they have long to run runs its trunk beside them
     lookahead: true
     # largest accepted image width or height
     max_image_side: 8192

@@ -94,7 +94,8 @@ PARAMETERS = {
     'lookahead': (True, "with optimize: once a frame is out, run the next window's first "
                         'T - 1 ConvLSTM steps in the background, so a frame waits for one step '
                         '(the same arithmetic; the work moves into the idle time between '
-                        'frames)', None),
+                        'frames); a frame that comes while they have long to run runs its trunk '
+                        'beside them', None),
     'max_image_side': (8192, 'largest accepted image width or height', (1, 65536)),
     'warn_throttle_s': (5.0, 'seconds between repeated warnings of one kind', (0.0, 3600.0)),
     'stale_after_s': (1.0, 'seconds without input before diagnostics report stale input',
