@@ -365,6 +365,21 @@ def cmd_demo(args):
     return 0 if summary['frames_out'] else 1
 
 
+def cmd_compare(args):
+    """
+    Run ``pedmtl compare``: two evaluations of the same windows, B - A paired by pedestrian.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.compare import compare, format_comparison, load_result
+    from pedmtl_ros.evaluate import to_json
+    result = compare(load_result(args.a), load_result(args.b), rows=args.row or None,
+                     rounds=args.rounds, seed=args.seed, names=(args.a, args.b))
+    print(to_json(result) if args.json else format_comparison(result))
+    return 0
+
+
 def cmd_bench(args):
     """
     Run ``pedmtl bench``: single shot against sequential, per pedestrian count.
@@ -514,6 +529,17 @@ def build_parser():
     evaluation.add_argument('--device', default='cpu')
     evaluation.add_argument('--cache', help='frame cache directory (~/.cache/pedmtl_ros)')
     evaluation.set_defaults(func=cmd_eval)
+
+    comparison = verbs.add_parser('compare', help='two pedmtl eval --json results, paired by '
+                                                  'pedestrian: is B better than A?')
+    comparison.add_argument('a', help='the eval JSON of model A')
+    comparison.add_argument('b', help='the eval JSON of model B, on the same split')
+    comparison.add_argument('--row', action='append',
+                            help='a row to compare (repeatable; default: every row)')
+    comparison.add_argument('--rounds', type=int, default=1000, help='bootstrap rounds (1000)')
+    comparison.add_argument('--seed', type=int, default=0)
+    comparison.add_argument('--json', action='store_true', help='print JSON')
+    comparison.set_defaults(func=cmd_compare)
 
     demo = verbs.add_parser('demo', help='detector_node on a bag, with a planner and a summary')
     demo.add_argument('bag', nargs='?', default='bags/pedmtl_demo', help='the bag directory')

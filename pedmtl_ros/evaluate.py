@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
+from pedmtl_ros.compare import window_table
 from pedmtl_ros.config import PIE_CLASSES
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import (frame_step, FrameCache, split_videos, video_targets,
@@ -73,7 +74,9 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     :returns: a JSON-ready dict: ``accuracy``, ``f1``, ``auc``, ``balanced_accuracy``,
         ``trivial_accuracy``, ``trivial_f1`` (the all-peds row), ``rows`` (each row's
         metrics, with ``ci95``: 95% intervals of AUC and balanced accuracy over its
-        pedestrians, from :func:`~pedmtl_ros.metrics.bootstrap_ci`), ``map50`` (per class
+        pedestrians, from :func:`~pedmtl_ros.metrics.bootstrap_ci`, and ``windows``: every
+        window's key, label and score, from :func:`~pedmtl_ros.compare.window_table`),
+        ``map50`` (per class
         and ``mean``; fully occluded pedestrians are ignored boxes, counted in
         ``map50_ignored_boxes``), ``pedestrian_ap50_by_height`` (AP and ground-truth count per
         :data:`HEIGHT_BINS` range), ``roc`` (all-peds curve), and facts
@@ -175,6 +178,10 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
             labels.append(label)
             groups.append((v, ped_id))
         metrics = binary_metrics(labels, scores, groups=groups)
+        # every window's key, label and score: two evaluations pair on them (pedmtl compare)
+        metrics['windows'] = window_table(
+            [(f'{videos[v].set_id}/{videos[v].video_id}', f, ped_id) for v, f, ped_id, _ in
+             windows], labels, scores)
         result['rows'][name] = metrics
         if name == ROWS[0][0]:
             result.update({k: metrics[k] for k in ('accuracy', 'f1', 'auc',

@@ -87,6 +87,51 @@ def binary_metrics(labels, scores, threshold=0.5, groups=None):
     return metrics
 
 
+def _check_bootstrap(labels, score_lists, groups, level):
+    if not all(len(labels) == len(s) for s in score_lists) or len(labels) != len(groups):
+        raise ValueError('labels, scores and groups differ in length: ' + ', '.join(
+            str(len(v)) for v in (labels, *score_lists, groups)))
+    if not len(labels):
+        raise ValueError('no windows to bootstrap')
+    if not 0.0 < level < 1.0:
+        raise ValueError(f'level must be in (0, 1), got {level}')
+
+
+def _resampled_rows(groups, rounds, seed):
+    """
+    Draw the bootstrap's rounds: as many groups as there are, with replacement.
+
+    :param groups: ``[N]`` hashable group keys
+    :param rounds: how many rounds
+    :param seed: the resampling seed
+    :returns: ``(G, rows)``: the number of groups, and a generator of ``[M]`` window indices
+        per round (all the windows of each drawn group)
+    """
+    keys = {}
+    index = np.array([keys.setdefault(g, len(keys)) for g in groups])
+    members = [np.flatnonzero(index == g) for g in range(len(keys))]
+
+    def draw():
+        rng = np.random.default_rng(seed)
+        for _ in range(rounds):
+            chosen = rng.integers(0, len(members), len(members))
+            yield np.concatenate([members[g] for g in chosen])
+    return len(members), draw()
+
+
+def _balanced_accuracy(labels, predicted):
+    pos = labels == 1
+    hit = predicted == pos
+    return (hit[pos].mean() + hit[~pos].mean()) / 2
+
+
+def _percentiles(values, level):
+    if not values:
+        return [float('nan'), float('nan')]
+    tail = (1.0 - level) / 2 * 100
+    return [float(v) for v in np.percentile(values, [tail, 100 - tail])]
+
+
 def bootstrap_ci(labels, scores, groups, rounds=1000, level=0.95, seed=0, threshold=0.5):
     """
     Bound AUC and balanced accuracy by resampling whole groups (pedestrians) with replacement.
@@ -108,39 +153,72 @@ def bootstrap_ci(labels, scores, groups, rounds=1000, level=0.95, seed=0, thresh
     :raises ValueError: when the lengths differ, there are no windows, or ``level`` is not
         in (0, 1)
     """
+    _check_bootstrap(labels, [scores], groups, level)
     labels = np.asarray(labels, dtype=np.int64)
     scores = np.asarray(scores, dtype=np.float64)
-    if not len(labels) == len(scores) == len(groups):
-        raise ValueError(f'labels, scores and groups differ in length: {len(labels)}, '
-                         f'{len(scores)}, {len(groups)}')
-    if not len(labels):
-        raise ValueError('no windows to bootstrap')
-    if not 0.0 < level < 1.0:
-        raise ValueError(f'level must be in (0, 1), got {level}')
-    keys = {}
-    index = np.array([keys.setdefault(g, len(keys)) for g in groups])
-    members = [np.flatnonzero(index == g) for g in range(len(keys))]
     predicted = scores >= threshold
-    rng = np.random.default_rng(seed)
+    count, draws = _resampled_rows(groups, rounds, seed)
     aucs, balanced = [], []
-    for _ in range(rounds):
-        chosen = rng.integers(0, len(members), len(members))
-        rows = np.concatenate([members[g] for g in chosen])
-        y, hit = labels[rows], predicted[rows] == labels[rows].astype(bool)
-        pos = y == 1
-        if pos.all() or not pos.any():
+    for rows in draws:
+        y = labels[rows]
+        if (y == 1).all() or not (y == 1).any():
             continue
         aucs.append(auc(y, scores[rows]))
-        balanced.append((hit[pos].mean() + hit[~pos].mean()) / 2)
-    tail = (1.0 - level) / 2 * 100
+        balanced.append(_balanced_accuracy(y, predicted[rows]))
+    return {'auc': _percentiles(aucs, level),
+            'balanced_accuracy': _percentiles(balanced, level), 'groups': count}
 
-    def bounds(values):
-        if not values:
-            return [float('nan'), float('nan')]
-        return [float(v) for v in np.percentile(values, [tail, 100 - tail])]
 
-    return {'auc': bounds(aucs), 'balanced_accuracy': bounds(balanced),
-            'groups': len(members)}
+def paired_bootstrap(labels, scores_a, scores_b, groups, rounds=1000, level=0.95, seed=0,
+                     threshold=0.5):
+    """
+    Compare two models scored on the same windows, resampling the same pedestrians for both.
+
+    Two models' errors on one pedestrian are correlated, so the interval of their difference
+    is far narrower than their two intervals side by side suggest. Each round draws groups as
+    :func:`bootstrap_ci` does and takes the difference B - A on the rows drawn.
+
+    :param labels: ``[N]`` 0/1 ground truth
+    :param scores_a: ``[N]`` model A's probabilities of 1
+    :param scores_b: ``[N]`` model B's, on the same windows in the same order
+    :param groups: ``[N]`` hashable group keys
+    :param rounds: bootstrap rounds
+    :param level: the interval's coverage
+    :param seed: the resampling seed
+    :param threshold: predict 1 at or above this (for balanced accuracy)
+    :returns: for ``auc`` and ``balanced_accuracy`` each, ``{'a', 'b', 'difference' (b - a
+        on all windows), 'interval' ([low, high] of the difference at ``level``),
+        'share_not_better' (the
+        share of rounds in which B does not beat A)}``; and ``groups``, ``rounds`` (those
+        with both classes)
+    :raises ValueError: when the lengths differ, there are no windows, or ``level`` is not
+        in (0, 1)
+    """
+    _check_bootstrap(labels, [scores_a, scores_b], groups, level)
+    labels = np.asarray(labels, dtype=np.int64)
+    scores = [np.asarray(s, dtype=np.float64) for s in (scores_a, scores_b)]
+    predicted = [s >= threshold for s in scores]
+    metrics = {'auc': lambda rows, m: auc(labels[rows], scores[m][rows]),
+               'balanced_accuracy': lambda rows, m: _balanced_accuracy(labels[rows],
+                                                                       predicted[m][rows])}
+    count, draws = _resampled_rows(groups, rounds, seed)
+    differences = {name: [] for name in metrics}
+    for rows in draws:
+        y = labels[rows]
+        if (y == 1).all() or not (y == 1).any():
+            continue
+        for name, metric in metrics.items():
+            differences[name].append(metric(rows, 1) - metric(rows, 0))
+    everything = np.arange(len(labels))
+    result = {'groups': count, 'rounds': len(differences['auc'])}
+    for name, metric in metrics.items():
+        a, b = float(metric(everything, 0)), float(metric(everything, 1))
+        values = differences[name]
+        result[name] = {'a': a, 'b': b, 'difference': b - a,
+                        'interval': _percentiles(values, level),
+                        'share_not_better': float(np.mean(np.asarray(values) <= 0))
+                        if values else float('nan')}
+    return result
 
 
 def average_precision(scores, matched, num_truth):

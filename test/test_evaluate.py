@@ -11,6 +11,7 @@ from pedmtl_ros.data.frames import (frame_step, split_videos, video_targets,
                                     window_samples)
 from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.evaluate import evaluate, format_result, HEIGHT_BINS, parse_layers
+from pedmtl_ros.metrics import auc
 from pedmtl_ros.model.multitask import MultitaskNet
 import pytest
 import torch
@@ -75,6 +76,15 @@ def test_evaluate_trivial_baseline_is_positive_rate(setup):
     low, high = row['ci95']['auc']
     assert math.isnan(row['auc']) or low <= row['auc'] <= high
     assert f'({len(pedestrians)} pedestrians) AUC' in text
+    # every window's key, label and score, for pedmtl compare: the row's own figures again
+    windows = row['windows']
+    assert len(windows['keys']) == len(windows['labels']) == len(windows['scores']) == \
+        row['count']
+    assert sorted(windows['labels']) == sorted(labels)
+    assert math.isnan(row['auc']) or \
+        auc(windows['labels'], windows['scores']) == pytest.approx(row['auc'])
+    assert {(k[0], k[2]) for k in windows['keys']} == {
+        (f'{videos[v].set_id}/{videos[v].video_id}', ped) for v, ped in pedestrians}
 
 
 def test_eval_cli_json_and_layer_sweep(setup, capsys, tmp_path):

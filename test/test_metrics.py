@@ -4,7 +4,8 @@ import math
 
 import numpy as np
 from pedmtl_ros.metrics import (auc, average_precision, binary_metrics, bootstrap_ci,
-                                match_detections, match_in_height_range, roc_curve)
+                                match_detections, match_in_height_range, paired_bootstrap,
+                                roc_curve)
 import pytest
 
 
@@ -115,3 +116,36 @@ def test_bootstrap_ci_separable_and_misuse():
         bootstrap_ci([1, 0], [0.5], [0, 1])
     with pytest.raises(ValueError, match='level'):
         bootstrap_ci([1, 0], [0.5, 0.4], [0, 1], level=95)
+
+
+def test_paired_bootstrap_is_narrower_than_two_intervals_and_signs_the_difference():
+    rng = np.random.default_rng(1)
+    labels = np.repeat(np.array([1] * 15 + [0] * 15), 4)  # 30 pedestrians, 4 windows each
+    groups = np.repeat(np.arange(30), 4)
+    # B is A plus a small, consistent push towards the truth: on the same pedestrians
+    scores_a = np.clip(0.3 * labels + rng.random(120) * 0.7, 0, 1)
+    scores_b = np.clip(scores_a + 0.03 * (2 * labels - 1), 0, 1)
+    paired = paired_bootstrap(labels, scores_a, scores_b, groups, rounds=400)
+    d = paired['auc']
+    assert d['a'] == auc(labels, scores_a) and d['b'] == auc(labels, scores_b)
+    assert d['difference'] == d['b'] - d['a'] > 0
+    low, high = d['interval']
+    assert 0 < low <= d['difference'] <= high and d['share_not_better'] == 0.0
+    alone_a = bootstrap_ci(labels, scores_a, groups, rounds=400)['auc']
+    alone_b = bootstrap_ci(labels, scores_b, groups, rounds=400)['auc']
+    assert alone_a[1] > alone_b[0]  # side by side the two intervals overlap
+    assert paired['groups'] == 30 and paired['rounds'] == 400
+    # A against itself: a zero difference in every round, never better
+    same = paired_bootstrap(labels, scores_a, scores_a, groups, rounds=50)
+    assert same['auc']['interval'] == [0.0, 0.0] and same['auc']['share_not_better'] == 1.0
+    # swapped, the difference changes sign and B (now the worse) never beats A
+    swapped = paired_bootstrap(labels, scores_b, scores_a, groups, rounds=400)
+    assert swapped['auc']['difference'] == -d['difference']
+    assert swapped['auc']['interval'] == pytest.approx([-high, -low], abs=1e-12)
+    assert swapped['auc']['share_not_better'] == 1.0
+    assert swapped['balanced_accuracy']['difference'] == \
+        -paired['balanced_accuracy']['difference']
+    with pytest.raises(ValueError, match='differ in length'):
+        paired_bootstrap([1, 0], [0.5, 0.4], [0.5], [0, 1])
+    with pytest.raises(ValueError, match='no windows'):
+        paired_bootstrap([], [], [], [])
