@@ -11,6 +11,7 @@ buffered, intention is unknown. No ROS here.
 from concurrent.futures import ThreadPoolExecutor, wait as futures_wait
 from dataclasses import dataclass
 import math
+import statistics
 import time
 
 from pedmtl_ros.config import INTENT_CROSSING, INTENT_NOT_CROSSING, INTENT_UNKNOWN
@@ -168,7 +169,8 @@ class StreamingEngine:
         :param nms_threshold: NMS IoU threshold
         :param intent_threshold: ``p_cross`` at or above which intent is "crossing"
         :param parallel: run the two heads in parallel threads, each with half the intra-op
-            threads (``False``: one after the other, each with all of them)
+            threads (``False``: one after the other, each with all of them); kept in
+            :attr:`heads_parallel`, which :meth:`warm_up` may change
         :param max_detections: the most detections kept per frame
         :param optimize: run a copy of the model with batch norm folded into the convs, in
             channels-last memory format, and keep each frame's first-layer ConvLSTM input
@@ -178,9 +180,10 @@ class StreamingEngine:
             window's first ``T - 1`` ConvLSTM steps (its frames are all in) in a background
             thread, so the next frame waits for one step instead of ``T``. The arithmetic is
             the same; the work moves between frames, off the latency path, when there is idle
-            time between them (at the weights' frame rate). A frame that comes before those
-            steps are done runs its trunk beside them, in a head thread (with ``parallel``),
-            and only its intention step waits for them
+            time between them (at the weights' frame rate). A frame that comes while those
+            steps have longer to run than its trunk would lose on half the threads runs its
+            trunk beside them, in a thread of its own, and only its intention step waits for
+            them
         :raises ValueError: for a bad device or threshold, or ``lookahead`` without
             ``optimize``
         """
@@ -214,6 +217,7 @@ class StreamingEngine:
         # each head thread gets half the intra-op threads (OpenMP keeps the count per
         # thread), so the two heads share the cores instead of oversubscribing them
         self.head_threads = max(1, torch.get_num_threads() // 2)
+        self.heads_parallel = parallel  # warm_up(choose_heads=True) may change it
         self.pool = ThreadPoolExecutor(2, thread_name_prefix='pedmtl-head',
                                        initializer=torch.set_num_threads,
                                        initargs=(self.head_threads,)) if parallel else None
@@ -231,7 +235,7 @@ class StreamingEngine:
         self.trunk_pool = ThreadPoolExecutor(1, thread_name_prefix='pedmtl-trunk',
                                              initializer=torch.set_num_threads,
                                              initargs=(self.head_threads,)) \
-            if lookahead and parallel else None
+            if lookahead else None
         self._ahead = None  # the future of those steps' states, for the next frame
         self._ahead_started = None  # when they were submitted, in perf_counter seconds
         self._ahead_span = None  # the (start, end) of the steps the current frame used
@@ -344,7 +348,7 @@ class StreamingEngine:
         left = self.costs['ahead'] - (time.perf_counter() - self._ahead_started)
         return left > slower
 
-    def warm_up(self):
+    def warm_up(self, choose_heads=False, rounds=5):
         """
         Run a window of blank frames through every path a frame may take, then reset.
 
@@ -352,6 +356,15 @@ class StreamingEngine:
         here they do so before the camera's first frame, and the resident set stays flat after.
         Call it from the thread that will call :meth:`process`: run from another thread it
         left the frames measurably slower (the trunk about 30% in one measurement).
+
+        :param choose_heads: with ``lookahead`` and ``parallel``, also time frames with the
+            heads in parallel (each on half the threads) and one after the other (each on all
+            of them), alternately, and keep the faster (:attr:`heads_parallel`). With the
+            steps ahead done, a frame's intention is one step: where the detector's rest is
+            much longer, it runs faster on all the threads than beside that step
+        :param rounds: frames timed each way
+        :returns: ``{'parallel_ms', 'serial_ms'}``, the two medians, when heads were chosen,
+            else ``None``
         """
         height, width = self.detector.input_size
         frame = torch.zeros((height, width, 3), dtype=torch.uint8).numpy()
@@ -360,7 +373,21 @@ class StreamingEngine:
             self.wait_ahead()
         if self.trunk_pool is not None:
             self.trunk_pool.submit(self._trunk, frame, {}).result()
+        chosen = None
+        if choose_heads and self.lookahead and self.pool is not None:
+            times = {True: [], False: []}
+            for index in range(2 * rounds + 2):
+                self.heads_parallel = index % 2 == 0
+                start = time.perf_counter()
+                self.process(frame)
+                if index >= 2:  # one frame of each way first, untimed
+                    times[self.heads_parallel].append(time.perf_counter() - start)
+                self.wait_ahead()
+            chosen = {'parallel_ms': 1e3 * statistics.median(times[True]),
+                      'serial_ms': 1e3 * statistics.median(times[False])}
+            self.heads_parallel = chosen['parallel_ms'] <= chosen['serial_ms']
         self.reset()
+        return chosen
 
     def _trunk(self, image, timings):
         with torch.inference_mode():
@@ -405,7 +432,7 @@ class StreamingEngine:
             jobs.append(('intent', self._intent_from_gates, tap))
         elif ready:
             jobs.append(('intent', self._intent_head, window))
-        if self.pool is not None:
+        if self.pool is not None and self.heads_parallel:
             futures = [self.pool.submit(self._timed, name, timings, fn, arg)
                        for name, fn, arg in jobs]
             outputs = [future.result() for future in futures]

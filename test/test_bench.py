@@ -40,14 +40,19 @@ def test_bench_measures_every_variant(tmp_path):
     assert result['param_mb']['sequential'] == want
     assert write_plot(result, tmp_path / 'b.png').is_file()
     table = format_table(result)
-    assert table.count('\n') == 5
+    assert table.count('\n') == 6
+    heads = result['lookahead_heads']
+    assert heads['parallel'] == (heads['parallel_ms'] <= heads['serial_ms'])
+    assert table.splitlines()[-1] == (
+        f'lookahead heads {"in parallel" if heads["parallel"] else "in series"} (warm-up: '
+        f'{heads["parallel_ms"]:.1f} ms a frame in parallel, {heads["serial_ms"]:.1f} in series)')
     # throughput with frames back to back: three alternating blocks of two windows each
     stream = result['stream_fps']
     assert stream['frames'] == 2 * tiny_config().seq_len
     for name in ('single_shot_optimized', 'single_shot_lookahead'):
         blocks = stream['rounds_fps'][name]
         assert len(blocks) == 3 and min(blocks) > 0 and stream[name] == np.median(blocks)
-    assert table.splitlines()[-1] == (
+    assert table.splitlines()[-2] == (
         f'back to back (median of 3 blocks of {stream["frames"]} frames): optimized single '
         f'shot {stream["single_shot_optimized"]:.1f} fps, lookahead '
         f'{stream["single_shot_lookahead"]:.1f} fps')

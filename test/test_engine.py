@@ -224,11 +224,12 @@ def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch):
         assert engine.process(frames[4]).intent_ready
 
 
-@pytest.mark.parametrize('case', ['beside', 'almost_done', 'serial'])
+@pytest.mark.parametrize('case,parallel', [('beside', True), ('beside', False),
+                                           ('almost_done', True)])
 def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_model, monkeypatch,
-                                                                       case):
+                                                                       case, parallel):
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
-              'optimize': True, 'parallel': case != 'serial'}
+              'optimize': True, 'parallel': parallel}
     t = tiny_model.config.seq_len
     frames = _frames(t + 2)
     with StreamingEngine(tiny_model, **kwargs) as whole, \
@@ -244,7 +245,7 @@ def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_mode
 
         def slow_advance(gates, states=None):
             if gates.shape[1] > 1:  # the steps ahead, not the frame's own step
-                threading.Event().wait(0.3)
+                threading.Event().wait(0.5)
             return advance(gates, states)
 
         def named_trunk(x):
@@ -256,7 +257,8 @@ def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_mode
         ahead.costs['ahead'] = 10.0 if case == 'beside' else 0.0
         ahead._drop_ahead()
         ahead._schedule_ahead()  # slow steps ahead, under way when the frame comes
-        a, b = whole.process(frames[t]), ahead.process(frames[t])
+        b = ahead.process(frames[t])
+        a = whole.process(frames[t])
         steps_end = b.timings['ahead'][1]
         if case == 'beside':
             # the trunk ran in its own thread while the steps ran; the intention stage waited
@@ -265,7 +267,7 @@ def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_mode
             assert b.timings['ahead_wait'][1] <= b.timings['intent'][1]
             assert ahead.costs['trunk_beside'] == b.timings['trunk'][1] - b.timings['trunk'][0]
         else:
-            # the steps were about done, or no other share of threads: the trunk waited
+            # the steps were about done: the trunk waited for them, in the caller's thread
             assert threads == [threading.current_thread().name]
             assert steps_end <= b.timings['ahead_wait'][1] <= b.timings['trunk'][0]
             assert ahead.costs['trunk_beside'] is None
@@ -305,6 +307,33 @@ def test_engine_warm_up_runs_every_path_and_changes_nothing(tiny_model, monkeypa
             assert [c for c, _ in got] == [c for c, _ in want]
             assert np.allclose([v for _, v in got], [v for _, v in want], atol=1e-6,
                                equal_nan=True)
+
+
+def test_engine_warm_up_chooses_the_faster_heads_and_keeps_the_outputs(tiny_model):
+    kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
+              'optimize': True}
+    frames = _frames(tiny_model.config.seq_len + 1)
+    with StreamingEngine(tiny_model, **kwargs) as plain, \
+            StreamingEngine(tiny_model, lookahead=True, **kwargs) as chosen:
+        assert plain.warm_up(choose_heads=True) is None and plain.heads_parallel  # no lookahead
+        timed = chosen.warm_up(choose_heads=True, rounds=3)
+        assert timed['parallel_ms'] > 0 and timed['serial_ms'] > 0
+        assert chosen.heads_parallel == (timed['parallel_ms'] <= timed['serial_ms'])
+        assert len(chosen.ring) == 0 and len(chosen.gates) == 0
+        for want_parallel in (True, False):  # either way, the same outputs
+            chosen.heads_parallel = want_parallel
+            chosen.reset()
+            plain.reset()
+            for frame in frames:
+                a, b = plain.process(frame), chosen.process(frame)
+                chosen.wait_ahead()
+                got = {p.cell: p.p_cross for p in b.pedestrians}
+                want = {p.cell: p.p_cross for p in a.pedestrians}
+                assert got.keys() == want.keys() and want
+                if a.intent_ready:
+                    assert max(abs(got[c] - want[c]) for c in want) < 1e-5
+            if not want_parallel:  # one head after the other, in the caller's thread
+                assert b.timings['detector'][1] <= b.timings['intent'][0]
 
 
 def test_engine_head_threads_get_half_the_intra_op_threads(tiny_model):

@@ -314,8 +314,12 @@ class DetectorNode(Node):
             # working memory and kernels now, not at the camera's first frames, and from this
             # thread: a warm-up run from another one left each frame here about 7 ms slower
             start = time.monotonic()
-            self.engine.warm_up()
-            self.get_logger().info(f'engine warm in {time.monotonic() - start:.2f} s')
+            heads = self.engine.warm_up(choose_heads=True)
+            chosen = '' if heads is None else (
+                f'; heads {"in parallel" if self.engine.heads_parallel else "in series"} '
+                f'({heads["parallel_ms"]:.1f} ms a frame in parallel, {heads["serial_ms"]:.1f} '
+                'in series)')
+            self.get_logger().info(f'engine warm in {time.monotonic() - start:.2f} s{chosen}')
         except Exception as exc:  # the frames will say what is wrong, throttled
             self.get_logger().error(f'engine warm-up failed: {exc.__class__.__name__}: {exc}')
         finally:
