@@ -5,7 +5,9 @@ Per frame the shared trunk runs once, up to the tapped conv layer. Its output en
 ``T``-frame ring buffer kept on the compute device. Then the rest of the detector and the
 ConvLSTM head over the buffered window run in two threads at once, and each detected
 pedestrian takes the intention of its own grid cell and anchor. Until ``T`` frames are
-buffered, intention is unknown. No ROS here.
+buffered, intention is unknown. With ``lookahead`` the window's first ``T - 1`` steps run in
+a background thread between frames, and :meth:`StreamingEngine.warm_up` may put the two
+heads one after the other, since a frame's intention is then one step. No ROS here.
 """
 
 from concurrent.futures import ThreadPoolExecutor, wait as futures_wait

@@ -224,10 +224,12 @@ def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch):
         assert engine.process(frames[4]).intent_ready
 
 
-@pytest.mark.parametrize('case,parallel', [('beside', True), ('beside', False),
-                                           ('almost_done', True)])
+@pytest.mark.parametrize('case,parallel,series', [('beside', True, False),
+                                                  ('beside', False, True),
+                                                  ('beside', True, True),
+                                                  ('almost_done', True, True)])
 def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_model, monkeypatch,
-                                                                       case, parallel):
+                                                                       case, parallel, series):
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
               'optimize': True, 'parallel': parallel}
     t = tiny_model.config.seq_len
@@ -240,8 +242,15 @@ def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_mode
         ahead.wait_ahead()
         assert None not in (ahead.costs['trunk'], ahead.costs['ahead'])
         assert ahead.costs['trunk_beside'] is None  # every frame came after the steps
-        advance, trunk = ahead.model.intent.advance, ahead.detector.trunk
-        threads = []
+        advance, trunk, rest = ahead.model.intent.advance, ahead.detector.trunk, \
+            ahead.detector.rest
+        ahead.heads_parallel = not series  # as warm_up(choose_heads=True) may set it
+        threads, rest_threads = [], []
+
+        def named_rest(cache):
+            rest_threads.append(threading.current_thread().name)
+            return rest(cache)
+        monkeypatch.setattr(ahead.detector, 'rest', named_rest)
 
         def slow_advance(gates, states=None):
             if gates.shape[1] > 1:  # the steps ahead, not the frame's own step
@@ -266,9 +275,13 @@ def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_mode
             assert b.timings['ahead_wait'][0] < steps_end <= b.timings['ahead_wait'][1]
             assert b.timings['ahead_wait'][1] <= b.timings['intent'][1]
             assert ahead.costs['trunk_beside'] == b.timings['trunk'][1] - b.timings['trunk'][0]
+            # the heads then ran as chosen: in head threads, or in series in the caller's
+            assert rest_threads[0].startswith('pedmtl-head') if not series else \
+                rest_threads[0] == threading.current_thread().name
         else:
-            # the steps were about done: the trunk waited for them, in the caller's thread
-            assert threads == [threading.current_thread().name]
+            # the steps were about done: the trunk waited for them, in the caller's thread,
+            # and the heads ran in series there, as chosen
+            assert threads == [threading.current_thread().name] == rest_threads
             assert steps_end <= b.timings['ahead_wait'][1] <= b.timings['trunk'][0]
             assert ahead.costs['trunk_beside'] is None
         got = {p.cell: p.p_cross for p in b.pedestrians}
