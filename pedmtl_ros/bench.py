@@ -14,7 +14,8 @@ for each pedestrian count:
   a ring instead of recomputed for the whole window;
 - **single shot, lookahead**: the optimized engine that runs the next window's first ``T - 1``
   ConvLSTM steps in the background once a frame's result is out (``lookahead``), with its
-  heads in parallel or in series as its warm-up chose (``lookahead_heads``). Its time is
+  heads in parallel or in series as its warm-up chose and its frames recheck
+  (``lookahead_heads``). Its time is
   a frame's latency when the frame arrives after those steps are done (the bench waits for
   them, untimed, before the next variant runs); their own time is the ``ahead`` stage, work
   moved off the latency path, not removed. With frames back to back (``stream_fps``) the
@@ -317,7 +318,8 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             'threads': torch.get_num_threads(), 'repeats': repeats,
             'sequential_backbone': sequential.name, 'results': results,
             'vgg16_crop_ms': crop_ms, 'stream_fps': throughput,
-            'lookahead_heads': dict(heads, parallel=lookahead.heads_parallel),
+            'lookahead_heads': dict(heads, parallel=heads['parallel_ms'] <= heads['serial_ms'],
+                                    parallel_at_end=lookahead.heads_parallel),
             # medians over every timed frame; in parallel engines detector and intent overlap
             'stages_ms': {name: {stage: float(np.median(v)) for stage, v in found.items()}
                           for name, found in stages.items()},
@@ -374,8 +376,8 @@ def format_table(result):
     heads = result.get('lookahead_heads')
     if heads:
         lines.append(f'lookahead heads {"in parallel" if heads["parallel"] else "in series"} '
-                     f'(warm-up: {heads["parallel_ms"]:.1f} ms a frame in parallel, '
-                     f'{heads["serial_ms"]:.1f} in series)')
+                     f'after warm-up (the heads {heads["parallel_ms"]:.1f} ms a frame in '
+                     f'parallel, {heads["serial_ms"]:.1f} in series)')
     return '\n'.join(lines)
 
 

@@ -22,6 +22,7 @@ from pedmtl_ros.model.multitask import associate, intention_probs
 import torch
 
 COST_RATE = 0.2  # how fast the running means of stage times follow the last frames
+RECHECK_EVERY = 50  # after warm_up(choose_heads=True), every 50th frame runs the other heads
 
 
 class FeatureRing:
@@ -244,7 +245,10 @@ class StreamingEngine:
         self._ahead_wait = None  # the (start, end) of the current frame's wait for them
         # running means of the trunk on all threads, the trunk beside the steps ahead, and
         # those steps, in seconds: whether a frame waits for the steps or runs beside them
-        self.costs = {'trunk': None, 'trunk_beside': None, 'ahead': None}
+        self.costs = {'trunk': None, 'trunk_beside': None, 'ahead': None,
+                      'heads_parallel': None, 'heads_series': None}
+        self._choosing = False  # warm_up(choose_heads=True) sets it: heads_parallel adapts
+        self._since_other = 0  # frames since the heads last ran the way not chosen
 
     def reset(self):
         """Empty the ring buffer: intention is unknown until it refills."""
@@ -363,10 +367,13 @@ class StreamingEngine:
             heads in parallel (each on half the threads) and one after the other (each on all
             of them), alternately, and keep the faster (:attr:`heads_parallel`). With the
             steps ahead done, a frame's intention is one step: where the detector's rest is
-            much longer, it runs faster on all the threads than beside that step
+            much longer, it runs faster on all the threads than beside that step. The choice
+            stays open: later frames keep a running mean of the heads' time the chosen way,
+            one in ``RECHECK_EVERY`` times them the other way, and the faster way is kept
         :param rounds: frames timed each way
-        :returns: ``{'parallel_ms', 'serial_ms'}``, the two medians, when heads were chosen,
-            else ``None``
+        :returns: ``{'parallel_ms', 'serial_ms'}``, the medians of the heads' time (the
+            ``heads`` stage: the detector's rest and the intention, with their hand-offs),
+            when heads were chosen, else ``None``
         """
         height, width = self.detector.input_size
         frame = torch.zeros((height, width, 3), dtype=torch.uint8).numpy()
@@ -377,17 +384,22 @@ class StreamingEngine:
             self.trunk_pool.submit(self._trunk, frame, {}).result()
         chosen = None
         if choose_heads and self.lookahead and self.pool is not None:
+            self._choosing = False
             times = {True: [], False: []}
             for index in range(2 * rounds + 2):
                 self.heads_parallel = index % 2 == 0
-                start = time.perf_counter()
-                self.process(frame)
+                begin, end = self.process(frame).timings['heads']
                 if index >= 2:  # one frame of each way first, untimed
-                    times[self.heads_parallel].append(time.perf_counter() - start)
+                    times[self.heads_parallel].append(end - begin)
                 self.wait_ahead()
             chosen = {'parallel_ms': 1e3 * statistics.median(times[True]),
                       'serial_ms': 1e3 * statistics.median(times[False])}
             self.heads_parallel = chosen['parallel_ms'] <= chosen['serial_ms']
+            # the frames go on timing the heads, and one in RECHECK_EVERY runs them the
+            # other way: the running means start from these medians
+            self.costs['heads_parallel'] = chosen['parallel_ms'] / 1e3
+            self.costs['heads_series'] = chosen['serial_ms'] / 1e3
+            self._choosing, self._since_other = True, 0
         self.reset()
         return chosen
 
@@ -434,12 +446,30 @@ class StreamingEngine:
             jobs.append(('intent', self._intent_from_gates, tap))
         elif ready:
             jobs.append(('intent', self._intent_head, window))
-        if self.pool is not None and self.heads_parallel:
+        parallel = self.pool is not None and self.heads_parallel
+        settled = self._choosing and not beside and 'ahead_wait' not in timings
+        if settled:
+            self._since_other += 1
+            if self._since_other >= RECHECK_EVERY:  # now and then, the other way once
+                self._since_other, parallel = 0, not parallel
+        start = time.perf_counter()
+        if parallel:
             futures = [self.pool.submit(self._timed, name, timings, fn, arg)
                        for name, fn, arg in jobs]
             outputs = [future.result() for future in futures]
         else:
             outputs = [self._timed(name, timings, fn, arg) for name, fn, arg in jobs]
+        timings['heads'] = (start, time.perf_counter())
+        if settled and self._ahead_wait is None:
+            # the heads' time each way, from frames that did not wait for the steps ahead:
+            # the chosen way's running mean, and the other way's last recheck as it is (a
+            # choice made on a busy start heals at the next recheck); the faster is kept
+            name = 'heads_parallel' if parallel else 'heads_series'
+            if parallel == self.heads_parallel:
+                self._learn(name, timings['heads'])
+            else:
+                self.costs[name] = timings['heads'][1] - timings['heads'][0]
+            self.heads_parallel = self.costs['heads_parallel'] <= self.costs['heads_series']
         if self._ahead_span is not None:
             timings['ahead'], self._ahead_span = self._ahead_span, None  # ran before this frame
             self._learn('ahead', timings['ahead'])

@@ -43,9 +43,11 @@ def test_bench_measures_every_variant(tmp_path):
     assert table.count('\n') == 6
     heads = result['lookahead_heads']
     assert heads['parallel'] == (heads['parallel_ms'] <= heads['serial_ms'])
+    assert isinstance(heads['parallel_at_end'], bool)
     assert table.splitlines()[-1] == (
-        f'lookahead heads {"in parallel" if heads["parallel"] else "in series"} (warm-up: '
-        f'{heads["parallel_ms"]:.1f} ms a frame in parallel, {heads["serial_ms"]:.1f} in series)')
+        f'lookahead heads {"in parallel" if heads["parallel"] else "in series"} after warm-up '
+        f'(the heads {heads["parallel_ms"]:.1f} ms a frame in parallel, '
+        f'{heads["serial_ms"]:.1f} in series)')
     # throughput with frames back to back: three alternating blocks of two windows each
     stream = result['stream_fps']
     assert stream['frames'] == 2 * tiny_config().seq_len

@@ -349,6 +349,37 @@ def test_engine_warm_up_chooses_the_faster_heads_and_keeps_the_outputs(tiny_mode
                 assert b.timings['detector'][1] <= b.timings['intent'][0]
 
 
+def test_engine_heads_choice_is_rechecked_and_heals(tiny_model, monkeypatch):
+    import pedmtl_ros.engine as engine_module
+    monkeypatch.setattr(engine_module, 'RECHECK_EVERY', 4)
+    frames = _frames(12)
+    with StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0, optimize=True,
+                         lookahead=True) as engine:
+        engine.warm_up(choose_heads=True, rounds=2)
+        # a busy start made the heads in parallel look 10 s a frame: series was chosen
+        engine.costs['heads_parallel'], engine.heads_parallel = 10.0, False
+        rest, ways = engine.detector.rest, []
+
+        def named_rest(cache):
+            ways.append(threading.current_thread().name.startswith('pedmtl-head'))
+            return rest(cache)
+        monkeypatch.setattr(engine.detector, 'rest', named_rest)
+        for frame in frames[:4]:
+            engine.process(frame)
+            engine.wait_ahead()  # each frame comes after the steps ahead, as at 10 fps
+        # three frames the chosen way, then the fourth the other way: its real time replaced
+        # the wrong 10 s, and the faster way is kept from then on
+        assert ways == [False, False, False, True]
+        assert engine.costs['heads_parallel'] < 1.0
+        assert engine.heads_parallel == (engine.costs['heads_parallel']
+                                         <= engine.costs['heads_series'])
+        for frame in frames[4:12]:
+            engine.process(frame)
+            engine.wait_ahead()
+        # every fourth frame ran the way not chosen at the time: both ways keep being timed
+        assert len(ways) == 12 and True in ways[4:] and False in ways[4:]
+
+
 def test_engine_head_threads_get_half_the_intra_op_threads(tiny_model):
     before = torch.get_num_threads()
     torch.set_num_threads(4)

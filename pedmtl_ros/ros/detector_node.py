@@ -318,7 +318,7 @@ class DetectorNode(Node):
             chosen = '' if heads is None else (
                 f'; heads {"in parallel" if self.engine.heads_parallel else "in series"} '
                 f'({heads["parallel_ms"]:.1f} ms a frame in parallel, {heads["serial_ms"]:.1f} '
-                'in series)')
+                'in series; rechecked as frames come)')
             self.get_logger().info(f'engine warm in {time.monotonic() - start:.2f} s{chosen}')
         except Exception as exc:  # the frames will say what is wrong, throttled
             self.get_logger().error(f'engine warm-up failed: {exc.__class__.__name__}: {exc}')
