@@ -255,8 +255,11 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
         rclpy.shutdown(context=context)
     summary = summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s,
                         diagnostics, processing)
+    # the node's own line on its warm-up: how long, and the order its heads chose
+    warm = [line.strip() for line in node_log if 'engine warm in' in line]
     summary.update(node_alive_at_end=alive, node_exit_code=process.returncode,
-                   node_params=dict(node_params or {}))
+                   node_params=dict(node_params or {}),
+                   node_warm_up=warm[0][warm[0].index('engine warm in'):] if warm else None)
     if annotated:
         summary['annotated_images_received'] = viewed[0]
     summary['passed'] = bool(summary['rss_ok'] and summary['latency_ok'] and alive and
