@@ -447,7 +447,8 @@ class StreamingEngine:
         elif ready:
             jobs.append(('intent', self._intent_head, window))
         parallel = self.pool is not None and self.heads_parallel
-        settled = self._choosing and not beside and 'ahead_wait' not in timings
+        # frames of a full window that did not wait for the steps ahead time the heads
+        settled = self._choosing and ready and not beside and 'ahead_wait' not in timings
         if settled:
             self._since_other += 1
             if self._since_other >= RECHECK_EVERY:  # now and then, the other way once

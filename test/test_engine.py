@@ -352,10 +352,16 @@ def test_engine_warm_up_chooses_the_faster_heads_and_keeps_the_outputs(tiny_mode
 def test_engine_heads_choice_is_rechecked_and_heals(tiny_model, monkeypatch):
     import pedmtl_ros.engine as engine_module
     monkeypatch.setattr(engine_module, 'RECHECK_EVERY', 4)
-    frames = _frames(12)
+    t = tiny_model.config.seq_len
+    frames = _frames(t + 12)
     with StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0, optimize=True,
                          lookahead=True) as engine:
         engine.warm_up(choose_heads=True, rounds=2)
+        for frame in frames[:t - 1]:  # a window filling times nothing: its intention is empty
+            engine.process(frame)
+            engine.wait_ahead()
+        assert engine._since_other == 0
+        frames = frames[t - 1:]
         # a busy start made the heads in parallel look 10 s a frame: series was chosen
         engine.costs['heads_parallel'], engine.heads_parallel = 10.0, False
         rest, ways = engine.detector.rest, []
