@@ -447,7 +447,8 @@ class StreamingEngine:
         elif ready:
             jobs.append(('intent', self._intent_head, window))
         parallel = self.pool is not None and self.heads_parallel
-        # frames of a full window that did not wait for the steps ahead time the heads
+        # frames of a full window whose steps ahead were done before their trunk (so their
+        # intention stage cannot wait for them either) time the heads
         settled = self._choosing and ready and not beside and 'ahead_wait' not in timings
         if settled:
             self._since_other += 1
@@ -461,7 +462,7 @@ class StreamingEngine:
         else:
             outputs = [self._timed(name, timings, fn, arg) for name, fn, arg in jobs]
         timings['heads'] = (start, time.perf_counter())
-        if settled and self._ahead_wait is None:
+        if settled:
             # the heads' time each way, from frames that did not wait for the steps ahead:
             # the chosen way's running mean, and the other way's last recheck as it is (a
             # choice made on a busy start heals at the next recheck); the faster is kept
