@@ -113,6 +113,17 @@ class FeatureRing:
         """
         return self.data[self.newest_slots(count)]
 
+    def latest(self):
+        """
+        Return the newest frame as a view of its slot, without copying it.
+
+        :returns: ``[C, H, W]``, valid until ``capacity`` more frames are pushed
+        :raises ValueError: when the ring is empty
+        """
+        if not self.count:
+            raise ValueError('latest frame asked of an empty ring')
+        return self.data[(self.next - 1) % self.capacity]
+
     def reset(self):
         """Forget every buffered frame."""
         self.count = 0
@@ -203,6 +214,9 @@ class StreamingEngine:
             fuse_batchnorm(model)
             # NHWC convolutions skip oneDNN's layout reorders: about 20% off the detector
             model = model.to(memory_format=torch.channels_last)
+            # not the ConvLSTM: its maps are small, its gates are channel slices (strided in
+            # NHWC) and its states and ring are NCHW, so there it is NCHW that skips reorders
+            model.intent.to(memory_format=torch.contiguous_format)
         self.optimize = optimize
         self.model = model
         self.detector = model.detector
@@ -310,9 +324,9 @@ class StreamingEngine:
         if ahead is not None:
             # the window's first T - 1 steps ran after the last frame: only this one is left
             # (a failure of theirs is raised here, once, after this frame entered the ring)
-            states, self._ahead_span = ahead.result()
-            newest = self.gates.newest(1).unsqueeze(0)  # [1, 1, 4 * hidden, H', W']
-            return head.readout(head.advance(newest, states))
+            states, h_gates, self._ahead_span = ahead.result()
+            newest = self.gates.latest()[None, None]  # [1, 1, 4 * hidden, H', W'], a view
+            return head.readout(head.advance(newest, states, h_gates))
         return head.forward_gates(self.gates.ordered().unsqueeze(0))
 
     def _schedule_ahead(self):
@@ -329,7 +343,10 @@ class StreamingEngine:
             start = time.perf_counter()
             prefix = self.gates.data[slots].unsqueeze(0)  # [1, T - 1, 4 * hidden, H', W']
             states = self.model.intent.advance(prefix)
-            return states, (start, time.perf_counter())
+            # and the hidden projections of the last step's states: the frame's own step
+            # then adds only its input's
+            h_gates = self.model.intent.hidden_gates(states)
+            return states, h_gates, (start, time.perf_counter())
 
     def wait_ahead(self):
         """
@@ -338,7 +355,7 @@ class StreamingEngine:
         :returns: their ``(start, end)`` in ``time.perf_counter()`` seconds, or ``None`` when
             none are under way
         """
-        return None if self._ahead is None else self._ahead.result()[1]
+        return None if self._ahead is None else self._ahead.result()[-1]
 
     def _learn(self, name, span):
         seconds, mean = span[1] - span[0], self.costs[name]

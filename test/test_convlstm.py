@@ -22,6 +22,38 @@ def test_convlstm_head_forward_gates_equals_forward():
     torch.testing.assert_close(head.forward_gates(gates), head(seq))
 
 
+def test_convlstm_head_advance_in_parts_equals_the_whole_window():
+    head = _head()
+    gates = head.input_gates(torch.randn(5, 6, 3, 4)).view(1, 5, -1, 3, 4)
+    whole = head.advance(gates)
+    first = head.advance(gates[:, :4])
+    h_gates = head.hidden_gates(first)
+    assert [g.shape for g in h_gates] == [(1, 4 * n, 3, 4) for n in (4, 5, 3)]
+    computed = head.advance(gates[:, 4:], first)
+    ahead = head.advance(gates[:, 4:], first, h_gates)
+    for (h_w, c_w), (h_c, c_c), (h_a, c_a) in zip(whole, computed, ahead):
+        torch.testing.assert_close(h_c, h_w)
+        torch.testing.assert_close(c_c, c_w)
+        # the hidden projections made ahead are the ones the step would make: same numbers
+        torch.testing.assert_close(h_a, h_c, rtol=0, atol=0)
+        torch.testing.assert_close(c_a, c_c, rtol=0, atol=0)
+    assert head.hidden_gates([None] * 3) == [None] * 3  # zero states add nothing
+
+
+def test_convlstm_head_advance_uses_the_given_hidden_projections_for_its_first_step():
+    head = _head()
+    gates = head.input_gates(torch.randn(4, 6, 3, 4)).view(1, 4, -1, 3, 4)
+    first = head.advance(gates[:, :2])
+    shifted = [g + 1.0 for g in head.hidden_gates(first)]
+    got = head.advance(gates[:, 2:], first, shifted)
+    assert not torch.allclose(got[-1][0], head.advance(gates[:, 2:], first)[-1][0])
+    # the second step projects the first one's states itself
+    want = head.advance(gates[:, 3:], head.advance(gates[:, 2:3], first, shifted))
+    for (h_g, c_g), (h_w, c_w) in zip(got, want):
+        torch.testing.assert_close(h_g, h_w, rtol=0, atol=0)
+        torch.testing.assert_close(c_g, c_w, rtol=0, atol=0)
+
+
 def test_convlstm_head_depends_on_frame_order():
     head = _head()
     seq = torch.randn(1, 5, 6, 3, 4)

@@ -48,6 +48,21 @@ def test_feature_ring_newest_is_a_copy_in_order():
         ring.newest(4)
 
 
+def test_feature_ring_latest_is_a_view_of_the_newest_slot():
+    ring = FeatureRing(2, (1, 1, 1))
+    with pytest.raises(ValueError, match='empty ring'):
+        ring.latest()
+    for value in range(3):  # wrapped: the newest, 2, lies in slot 0
+        ring.push(torch.full((1, 1, 1), float(value)))
+        assert ring.latest().item() == value
+    latest = ring.latest()
+    assert latest.data_ptr() == ring.data[0].data_ptr()
+    ring.push(torch.full((1, 1, 1), 7.0))
+    assert latest.item() == 2.0  # the next push went to the other slot
+    ring.push(torch.full((1, 1, 1), 8.0))
+    assert latest.item() == 8.0  # capacity pushes later, the slot is reused
+
+
 def _frames(n, seed=0):
     rng = np.random.default_rng(seed)
     return [rng.integers(0, 256, (120, 200, 3), dtype=np.uint8) for _ in range(n)]
@@ -174,6 +189,13 @@ def test_engine_optimized_path_equals_reference(tiny_model, intent_pool):
                 assert max(abs(got[c] - want[c]) for c in want) < 1e-4, index
     assert all(layer.bn is None for layer in fast.model.modules()
                if hasattr(layer, 'bn'))
+    # the detector in NHWC; the ConvLSTM, whose gates are channel slices, in NCHW
+    convs = {part: [m.weight for m in getattr(fast.model, part).modules()
+                    if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1)]
+             for part in ('detector', 'intent')}
+    assert convs['detector'] and convs['intent']
+    assert all(w.is_contiguous(memory_format=torch.channels_last) for w in convs['detector'])
+    assert all(w.is_contiguous() for w in convs['intent'])
     assert any(getattr(layer, 'bn', None) is not None for layer in tiny_model.modules())
 
 
@@ -200,6 +222,17 @@ def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model)
                 assert max(abs(got[c] - want[c]) for c in want) < 1e-5, index
             else:
                 assert all(math.isnan(v) for v in got.values())
+        # the steps ahead also projected their last states: the frame's step does not
+        threads = []
+        for cell in ahead.model.intent.cells:
+            cell.hidden_conv.register_forward_hook(
+                lambda *_: threads.append(threading.current_thread().name))
+        ahead.wait_ahead()
+        threads.clear()
+        ahead.process(frames[-1])
+        ahead.wait_ahead()
+        assert len(threads) == len(ahead.model.intent.cells) * (t - 1)
+        assert all(name.startswith('pedmtl-ahead') for name in threads)
     assert ahead.ahead_pool is None and ahead._ahead is None  # closed
     with pytest.raises(ValueError, match='lookahead needs optimize'):
         StreamingEngine(tiny_model, lookahead=True)
@@ -252,10 +285,10 @@ def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_mode
             return rest(cache)
         monkeypatch.setattr(ahead.detector, 'rest', named_rest)
 
-        def slow_advance(gates, states=None):
+        def slow_advance(gates, states=None, h_gates=None):
             if gates.shape[1] > 1:  # the steps ahead, not the frame's own step
                 threading.Event().wait(0.5)
-            return advance(gates, states)
+            return advance(gates, states, h_gates)
 
         def named_trunk(x):
             threads.append(threading.current_thread().name)

@@ -35,12 +35,14 @@ class ConvLSTMCell(nn.Module):
         self.hidden_conv = nn.Conv2d(hidden, 4 * hidden, kernel, padding=kernel // 2,
                                      bias=False)
 
-    def step(self, x_gates, state):
+    def step(self, x_gates, state, h_gates=None):
         """
         Advance one time step from a precomputed input projection.
 
         :param x_gates: ``input_conv(x)``, ``[N, 4 * hidden, H, W]``
         :param state: ``(h, c)``, each ``[N, hidden, H, W]``, or ``None`` for zeros
+        :param h_gates: ``hidden_conv(h)`` of ``state``, ``[N, 4 * hidden, H, W]``, when it
+            was computed before the input came (``None``: computed here)
         :returns: the new ``(h, c)``
         """
         if state is None:
@@ -49,7 +51,9 @@ class ConvLSTMCell(nn.Module):
             c = torch.sigmoid(i) * torch.tanh(g)
         else:
             h, c = state
-            i, f, o, g = (x_gates + self.hidden_conv(h)).chunk(4, dim=1)
+            if h_gates is None:
+                h_gates = self.hidden_conv(h)
+            i, f, o, g = (x_gates + h_gates).chunk(4, dim=1)
             c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         h = torch.sigmoid(o) * torch.tanh(c)
         return h, c
@@ -104,26 +108,42 @@ class ConvLSTMHead(nn.Module):
         """
         return self.readout(self.advance(gates))
 
-    def advance(self, gates, states=None):
+    def advance(self, gates, states=None, h_gates=None):
         """
         Run time steps of the recurrence, from zero state or from earlier steps' states.
 
         Running steps ``1..k`` and then ``k+1..T`` from their states is the same arithmetic as
-        running ``1..T`` at once, so a window's first steps may be computed ahead of time.
+        running ``1..T`` at once, so a window's first steps may be computed ahead of time,
+        and with them the hidden projections that step ``k+1`` adds (:meth:`hidden_gates`).
 
         :param gates: ``[N, T', 4 * hidden[0], H / pool, W / pool]``, oldest frame first
         :param states: each layer's ``(h, c)`` after the steps before (``None``: zeros)
+        :param h_gates: :meth:`hidden_gates` of ``states``, for the first step (``None``:
+            computed here)
         :returns: each layer's ``(h, c)``, each ``[N, hidden[l], H / pool, W / pool]``
         """
         states = list(states) if states is not None else [None] * len(self.cells)
+        h_gates = list(h_gates) if h_gates is not None else [None] * len(self.cells)
         for t in range(gates.shape[1]):
-            states[0] = self.cells[0].step(gates[:, t], states[0])
+            states[0] = self.cells[0].step(gates[:, t], states[0], h_gates[0])
             x = states[0][0]
             for index in range(1, len(self.cells)):
                 cell = self.cells[index]
-                states[index] = cell.step(cell.input_conv(x), states[index])
+                states[index] = cell.step(cell.input_conv(x), states[index], h_gates[index])
                 x = states[index][0]
+            h_gates = [None] * len(self.cells)
         return states
+
+    def hidden_gates(self, states):
+        """
+        Project each layer's hidden state for the next step, before that step's input comes.
+
+        :param states: each layer's ``(h, c)``, as :meth:`advance` returns them
+        :returns: each layer's ``hidden_conv(h)``, ``[N, 4 * hidden[l], H / pool, W / pool]``
+            (``None`` for a zero state)
+        """
+        return [None if state is None else cell.hidden_conv(state[0])
+                for cell, state in zip(self.cells, states)]
 
     def readout(self, states):
         """
