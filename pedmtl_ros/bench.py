@@ -110,7 +110,7 @@ def scene_region(raw, num_anchors, pedestrian_class, count, seed=0):
 
 
 class _SceneDetector:
-    """An engine's detector whose region output is swapped for a scene after it has run."""
+    """A detector whose region output is swapped for a scene after it has run."""
 
     def __init__(self, detector):
         self._detector = detector
@@ -119,8 +119,12 @@ class _SceneDetector:
     def __getattr__(self, name):
         return getattr(self._detector, name)
 
+    def __call__(self, x):
+        raw = self._detector(x)  # the real cost is paid
+        return raw if self.scene is None else self.scene
+
     def rest(self, cache):
-        raw = self._detector.rest(cache)  # the real cost is paid
+        raw = self._detector.rest(cache)
         return raw if self.scene is None else self.scene
 
 
@@ -166,8 +170,9 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     :param vgg_divisor: 1 for VGG16 in the sequential branch, 4 for the reduced variant
     :param checkpoint: a checkpoint to time instead of a fresh ``config`` model
     :param log: where progress goes
-    :returns: the JSON-ready result (median and p95 in ms per variant and count). Each
-        single-shot engine sees ``peds`` pedestrians a frame (:func:`scene_region`); a
+    :returns: the JSON-ready result (median and p95 in ms per variant and count). Every
+        variant, the detectors alone too, sees ``peds`` pedestrians a frame
+        (:func:`scene_region`); a
         row's ``postprocess_ms`` is the optimized engine's median for decode, NMS,
         association and records, the only stage that depends on the count; its
         ``rounds_ms`` holds every timed round of each variant (and of ``postprocess``);
@@ -195,10 +200,13 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     # as the node runs it: heads in parallel or in series, whichever warm-up timed faster
     heads = lookahead.warm_up(choose_heads=True)
     engines = (parallel, serial, optimized, lookahead)
-    detector_optimized = optimized.detector
+    # the detectors alone see the row's pedestrians too: they decode and suppress as many
+    detector_plain = _SceneDetector(model.detector)
+    detector_optimized = _SceneDetector(optimized.detector)
     scenes = [_SceneDetector(engine.detector) for engine in engines]
     for engine, scene in zip(engines, scenes):
         engine.detector = scene
+    scenes += [detector_plain, detector_optimized]
     sync = torch.cuda.synchronize if str(device).startswith('cuda') else (lambda: None)
     results = []
     frame_index = [0]
@@ -225,11 +233,20 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             return result
         return run
 
-    def optimized_detector():
-        with torch.inference_mode():
-            x = preprocess(next_frame(), detector_optimized.input_size, device).contiguous(
-                memory_format=torch.channels_last)
-            detections_from_raw(detector_optimized(x), detector_optimized, size, 0.25, 0.45)
+    def detector_only(count, optimize):
+        def run():
+            if optimize:
+                with torch.inference_mode():
+                    x = preprocess(next_frame(), detector_optimized.input_size,
+                                   device).contiguous(memory_format=torch.channels_last)
+                    found = detections_from_raw(detector_optimized(x), detector_optimized,
+                                                size, 0.25, 0.45)
+            else:
+                found = detect(detector_plain, next_frame(), 0.25, 0.45, device)
+            seen = int((found.labels == model.config.pedestrian_class).sum())
+            if seen != count:
+                raise RuntimeError(f'the detector alone saw {seen} pedestrians, not {count}')
+        return run
 
     def sequential_run(count):
         boxes = _boxes(count, size, rng)
@@ -237,7 +254,7 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
 
         def run():
             image = next_frame()
-            detect(model.detector, image, 0.25, 0.45, device)
+            detect(detector_plain, image, 0.25, 0.45, device)
             stream.process(image, boxes, tracks)
         return run
 
@@ -255,10 +272,10 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
         with torch.inference_mode():
             feature = sequential.crop_features(torch.rand(1, 3, 224, 224, device=device))[0]
         stream.fill(range(count), feature, [0.4, 0.4, 0.45, 0.6])
-        variants = {'detector': lambda: detect(model.detector, next_frame(), 0.25, 0.45, device),
+        variants = {'detector': detector_only(count, optimize=False),
                     'single_shot': single_shot(parallel, count, 'single_shot'),
                     'single_shot_serial': single_shot(serial, count, 'single_shot_serial'),
-                    'detector_optimized': optimized_detector,
+                    'detector_optimized': detector_only(count, optimize=True),
                     'single_shot_optimized': single_shot(optimized, count,
                                                          'single_shot_optimized'),
                     'single_shot_lookahead': single_shot(lookahead, count,
