@@ -15,7 +15,8 @@ for each pedestrian count:
 - **single shot, lookahead**: the optimized engine that runs the next window's first ``T - 1``
   ConvLSTM steps in the background once a frame's result is out (``lookahead``), with its
   heads in parallel or in series as its warm-up chose and its frames recheck
-  (``lookahead_heads``). Its time is
+  (``lookahead_heads``), and its ConvLSTM NCHW or channels-last, the same way
+  (``intent_layout``, for the optimized engine too). Its time is
   a frame's latency when the frame arrives after those steps are done (the bench waits for
   them, untimed, before the next variant runs); their own time is the ``ahead`` stage, work
   moved off the latency path, not removed. With frames back to back (``stream_fps``) the
@@ -197,8 +198,10 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     optimized = StreamingEngine(model, device, conf_threshold=0.25, optimize=True)
     lookahead = StreamingEngine(model, device, conf_threshold=0.25, optimize=True,
                                 lookahead=True)
-    # as the node runs it: heads in parallel or in series, whichever warm-up timed faster
-    heads = lookahead.warm_up(choose_heads=True)
+    # as the node runs it: heads in parallel or in series and the ConvLSTM NCHW or
+    # channels-last, whichever warm-up timed faster (the optimized engine chooses its layout)
+    heads = lookahead.warm_up(choose_heads=True, choose_layout=True)
+    optimized.warm_up(choose_layout=True)
     engines = (parallel, serial, optimized, lookahead)
     # the detectors alone see the row's pedestrians too: they decode and suppress as many
     detector_plain = _SceneDetector(model.detector)
@@ -337,6 +340,9 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             'vgg16_crop_ms': crop_ms, 'stream_fps': throughput,
             'lookahead_heads': dict(heads, parallel=heads['parallel_ms'] <= heads['serial_ms'],
                                     parallel_at_end=lookahead.heads_parallel),
+            'intent_layout': {name: dict(engine.layout_ms, layout=engine.intent_layout)
+                              for name, engine in (('single_shot_optimized', optimized),
+                                                   ('single_shot_lookahead', lookahead))},
             # medians over every timed frame; in parallel engines detector and intent overlap
             'stages_ms': {name: {stage: float(np.median(v)) for stage, v in found.items()}
                           for name, found in stages.items()},
@@ -395,6 +401,14 @@ def format_table(result):
         lines.append(f'lookahead heads {"in parallel" if heads["parallel"] else "in series"} '
                      f'after warm-up (the heads {heads["parallel_ms"]:.1f} ms a frame in '
                      f'parallel, {heads["serial_ms"]:.1f} in series)')
+    layouts = result.get('intent_layout')
+    if layouts:
+        shown = {'nchw': 'NCHW', 'channels_last': 'channels-last'}
+        lines.append('ConvLSTM layout after warm-up (a frame of intention work, NCHW / '
+                     'channels-last): ' + ', '.join(
+                         f'{name.replace("single_shot_", "")} {shown[v["layout"]]} '
+                         f'({v["nchw"]:.1f} / {v["channels_last"]:.1f} ms)'
+                         for name, v in layouts.items()))
     return '\n'.join(lines)
 
 

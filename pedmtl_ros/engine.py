@@ -214,8 +214,9 @@ class StreamingEngine:
             fuse_batchnorm(model)
             # NHWC convolutions skip oneDNN's layout reorders: about 20% off the detector
             model = model.to(memory_format=torch.channels_last)
-            # not the ConvLSTM: its maps are small, its gates are channel slices (strided in
-            # NHWC) and its states and ring are NCHW, so there it is NCHW that skips reorders
+            # the ConvLSTM NCHW until warm_up(choose_layout=True) times both: its gates are
+            # channel slices (strided in NHWC) and its ring is NCHW, and a narrow head ran
+            # faster NCHW, a wide one channels-last
             model.intent.to(memory_format=torch.contiguous_format)
         self.optimize = optimize
         self.model = model
@@ -262,6 +263,10 @@ class StreamingEngine:
         self.costs = {'trunk': None, 'trunk_beside': None, 'ahead': None,
                       'heads_parallel': None, 'heads_series': None}
         self._choosing = False  # warm_up(choose_heads=True) sets it: heads_parallel adapts
+        # the ConvLSTM's memory format ('nchw' or 'channels_last'), and, once warm_up has
+        # timed them, a frame's intention work each way (ms)
+        self.intent_layout = 'nchw' if optimize else None
+        self.layout_ms = None
         self._since_other = 0  # frames since the heads last ran the way not chosen
 
     def reset(self):
@@ -371,7 +376,49 @@ class StreamingEngine:
         left = self.costs['ahead'] - (time.perf_counter() - self._ahead_started)
         return left > slower
 
-    def warm_up(self, choose_heads=False, rounds=5):
+    def _set_layout(self, layout):
+        formats = {'nchw': torch.contiguous_format, 'channels_last': torch.channels_last}
+        self.model.intent.to(memory_format=formats[layout])
+        self.intent_layout = layout
+
+    def _intent_work(self):
+        # a frame's intention work as the engine runs it: with lookahead the steps ahead (in
+        # their thread) and the frame's projection and one step; without, the projection and
+        # the whole window
+        head, t = self.model.intent, self.gates.capacity
+        tap = torch.zeros((1, self.detector.tap_channels) + tuple(self.detector.grid),
+                          device=self.device).contiguous(memory_format=torch.channels_last)
+        window = self.gates.data.unsqueeze(0)  # [1, T, 4 * hidden, H', W']
+
+        def ahead():
+            with torch.inference_mode():
+                states = head.advance(window[:, :t - 1])
+                return states, head.hidden_gates(states)
+
+        with torch.inference_mode():
+            if self.lookahead:
+                states, h_gates = self.ahead_pool.submit(ahead).result()
+                newest = head.input_gates(tap).unsqueeze(1)  # [1, 1, 4 * hidden, H', W']
+                logits = head.readout(head.advance(newest, states, h_gates))
+            else:
+                head.input_gates(tap)
+                logits = head.forward_gates(window)
+            logits.cpu()  # waits for a GPU
+
+    def _choose_layout(self, rounds):
+        times = {'nchw': [], 'channels_last': []}
+        for index in range(2 * rounds + 2):
+            layout = ('nchw', 'channels_last')[index % 2]
+            self._set_layout(layout)
+            start = time.perf_counter()
+            self._intent_work()
+            if index >= 2:  # one of each way first, untimed
+                times[layout].append(time.perf_counter() - start)
+        self.layout_ms = {name: 1e3 * statistics.median(values)
+                          for name, values in times.items()}
+        self._set_layout(min(self.layout_ms, key=self.layout_ms.get))
+
+    def warm_up(self, choose_heads=False, rounds=5, choose_layout=False):
         """
         Run a window of blank frames through every path a frame may take, then reset.
 
@@ -388,10 +435,17 @@ class StreamingEngine:
             stays open: later frames keep a running mean of the heads' time the chosen way,
             one in ``RECHECK_EVERY`` times them the other way, and the faster way is kept
         :param rounds: frames timed each way
+        :param choose_layout: with ``optimize``, first time a frame's intention work (with
+            ``lookahead``, the steps ahead and the frame's own step) with the ConvLSTM NCHW
+            and channels-last, alternately, ``rounds`` times each, and keep the faster
+            (:attr:`intent_layout`, the medians in :attr:`layout_ms`). The outputs are the
+            same either way, within float rounding
         :returns: ``{'parallel_ms', 'serial_ms'}``, the medians of the heads' time (the
             ``heads`` stage: the detector's rest and the intention, with their hand-offs),
             when heads were chosen, else ``None``
         """
+        if choose_layout and self.optimize:
+            self._choose_layout(rounds)
         height, width = self.detector.input_size
         frame = torch.zeros((height, width, 3), dtype=torch.uint8).numpy()
         for _ in range(self.ring.capacity + 1):

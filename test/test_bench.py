@@ -40,11 +40,23 @@ def test_bench_measures_every_variant(tmp_path):
     assert result['param_mb']['sequential'] == want
     assert write_plot(result, tmp_path / 'b.png').is_file()
     table = format_table(result)
-    assert table.count('\n') == 6
+    assert table.count('\n') == 7
     heads = result['lookahead_heads']
     assert heads['parallel'] == (heads['parallel_ms'] <= heads['serial_ms'])
     assert isinstance(heads['parallel_at_end'], bool)
+    # both optimized engines timed their ConvLSTM each way and kept the faster
+    layouts = result['intent_layout']
+    assert layouts.keys() == {'single_shot_optimized', 'single_shot_lookahead'}
+    for chosen in layouts.values():
+        assert chosen['layout'] == min(('nchw', 'channels_last'), key=chosen.get)
+    shown = {'nchw': 'NCHW', 'channels_last': 'channels-last'}
     assert table.splitlines()[-1] == (
+        'ConvLSTM layout after warm-up (a frame of intention work, NCHW / channels-last): '
+        + ', '.join(f'{name} {shown[layouts[f"single_shot_{name}"]["layout"]]} '
+                    f'({layouts[f"single_shot_{name}"]["nchw"]:.1f} / '
+                    f'{layouts[f"single_shot_{name}"]["channels_last"]:.1f} ms)'
+                    for name in ('optimized', 'lookahead')))
+    assert table.splitlines()[-2] == (
         f'lookahead heads {"in parallel" if heads["parallel"] else "in series"} after warm-up '
         f'(the heads {heads["parallel_ms"]:.1f} ms a frame in parallel, '
         f'{heads["serial_ms"]:.1f} in series)')
@@ -54,7 +66,7 @@ def test_bench_measures_every_variant(tmp_path):
     for name in ('single_shot_optimized', 'single_shot_lookahead'):
         blocks = stream['rounds_fps'][name]
         assert len(blocks) == 3 and min(blocks) > 0 and stream[name] == np.median(blocks)
-    assert table.splitlines()[-2] == (
+    assert table.splitlines()[-3] == (
         f'back to back (median of 3 blocks of {stream["frames"]} frames): optimized single '
         f'shot {stream["single_shot_optimized"]:.1f} fps, lookahead '
         f'{stream["single_shot_lookahead"]:.1f} fps')

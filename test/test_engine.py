@@ -382,6 +382,51 @@ def test_engine_warm_up_chooses_the_faster_heads_and_keeps_the_outputs(tiny_mode
                 assert b.timings['detector'][1] <= b.timings['intent'][0]
 
 
+@pytest.mark.parametrize('lookahead', [True, False])
+def test_engine_warm_up_chooses_the_faster_layout_and_keeps_the_outputs(
+        tiny_model, lookahead, monkeypatch):
+    kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
+              'optimize': True, 'lookahead': lookahead}
+    frames = _frames(tiny_model.config.seq_len + 1)
+    with StreamingEngine(tiny_model, **kwargs) as plain, \
+            StreamingEngine(tiny_model, **kwargs) as chosen:
+        assert plain.intent_layout == 'nchw' and plain.layout_ms is None
+        # channels-last made slow: timed, it loses
+        step = type(chosen.model.intent.cells[0]).step
+        slow = []
+
+        def slow_step(cell, x_gates, state, h_gates=None):
+            if cell.input_conv.weight.is_contiguous(memory_format=torch.channels_last):
+                slow.append(threading.current_thread().name)
+                threading.Event().wait(0.002)
+            return step(cell, x_gates, state, h_gates)
+        monkeypatch.setattr(type(chosen.model.intent.cells[0]), 'step', slow_step)
+        chosen.warm_up(rounds=2, choose_layout=True)
+        monkeypatch.undo()
+        assert slow and chosen.layout_ms['channels_last'] > chosen.layout_ms['nchw']
+        assert chosen.intent_layout == 'nchw'
+        weights = [m.weight for m in chosen.model.intent.modules()
+                   if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1)]
+        assert weights and all(w.is_contiguous() for w in weights)
+        if lookahead:  # the steps ahead were timed in their own thread
+            assert any(name.startswith('pedmtl-ahead') for name in slow)
+        assert len(chosen.ring) == 0 and len(chosen.gates) == 0
+        for layout in ('channels_last', 'nchw'):  # either way, the same outputs
+            chosen._set_layout(layout)
+            assert all(w.is_contiguous(memory_format=torch.channels_last) == (
+                layout == 'channels_last') for w in weights)
+            chosen.reset()
+            plain.reset()
+            for frame in frames:
+                a, b = plain.process(frame), chosen.process(frame)
+                chosen.wait_ahead()
+                got = {p.cell: p.p_cross for p in b.pedestrians}
+                want = {p.cell: p.p_cross for p in a.pedestrians}
+                assert got.keys() == want.keys() and want
+                if a.intent_ready:
+                    assert max(abs(got[c] - want[c]) for c in want) < 1e-5
+
+
 def test_engine_heads_choice_is_rechecked_and_heals(tiny_model, monkeypatch):
     import pedmtl_ros.engine as engine_module
     monkeypatch.setattr(engine_module, 'RECHECK_EVERY', 4)

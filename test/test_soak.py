@@ -155,6 +155,7 @@ def test_run_soak_streams_through_the_node(tmp_path):
     # the node's warm-up line, recorded: without lookahead there is no order of heads to choose
     assert summary['node_warm_up'].startswith('engine warm in ')
     assert 'heads' not in summary['node_warm_up']
+    assert '; ConvLSTM ' in summary['node_warm_up']  # its layout is chosen all the same
     assert 'remap rule' not in done.stderr  # nor did rcl read it off the soak's command line
     assert summary['images_sent'] == pytest.approx(180, abs=3)
     assert summary['clouds_received'] > 30  # sampled at 10 fps for 6 s

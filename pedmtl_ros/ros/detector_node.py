@@ -88,9 +88,10 @@ PARAMETERS = {
     'processing_rate': (0.0, 'frames per second sampled by stamp; 0 = the training rate '
                              'of the checkpoint (other rates change what the window means)',
                         (0.0, 240.0)),
-    'optimize': (True, 'fold batch norm into the convs, run them channels-last, and compute '
-                       'the first ConvLSTM projection of each frame once (equal to the '
-                       'reference within 1e-4)', None),
+    'optimize': (True, 'fold batch norm into the convs, run the detector channels-last and '
+                       'the ConvLSTM in the layout warm-up timed faster, and compute the first '
+                       'ConvLSTM projection of each frame once (equal to the reference within '
+                       '1e-4)', None),
     'lookahead': (True, "with optimize: once a frame is out, run the next window's first "
                         'T - 1 ConvLSTM steps in the background, so a frame waits for one step '
                         '(the same arithmetic; the work moves into the idle time between '
@@ -314,8 +315,13 @@ class DetectorNode(Node):
             # working memory and kernels now, not at the camera's first frames, and from this
             # thread: a warm-up run from another one left each frame here about 7 ms slower
             start = time.monotonic()
-            heads = self.engine.warm_up(choose_heads=True)
-            chosen = '' if heads is None else (
+            heads = self.engine.warm_up(choose_heads=True, choose_layout=True)
+            layout = self.engine.layout_ms
+            chosen = '' if layout is None else (
+                f'; ConvLSTM {self.engine.intent_layout.replace("_", "-")} (intention '
+                f'{layout["nchw"]:.1f} ms a frame nchw, {layout["channels_last"]:.1f} '
+                'channels-last)')
+            chosen += '' if heads is None else (
                 f'; heads {"in parallel" if self.engine.heads_parallel else "in series"} '
                 f'({heads["parallel_ms"]:.1f} ms a frame in parallel, {heads["serial_ms"]:.1f} '
                 'in series; rechecked as frames come)')
