@@ -1,5 +1,6 @@
 """Thresholding and class-wise NMS."""
 
+from pedmtl_ros.model.box_coding import box_iou
 from pedmtl_ros.model.postprocess import batched_nms, nms, postprocess
 import pytest
 import torch
@@ -11,6 +12,28 @@ SCORES = torch.tensor([0.9, 0.8, 0.7, 0.6])
 
 def test_nms_suppresses_overlaps_above_threshold():
     assert nms(BOXES, SCORES, 0.5).tolist() == [0, 2]
+
+
+def _greedy(boxes, scores, threshold):
+    # the definition, box by box: keep the best left, drop what overlaps it above threshold
+    left = sorted(range(len(scores)), key=lambda i: -float(scores[i]))
+    kept = []
+    while left:
+        best = left.pop(0)
+        kept.append(best)
+        left = [i for i in left if box_iou(boxes[best:best + 1], boxes[i:i + 1]).item()
+                <= threshold]
+    return kept
+
+
+def test_nms_matches_the_greedy_definition_on_random_boxes():
+    generator = torch.Generator().manual_seed(3)
+    for count, threshold in ((1, 0.5), (12, 0.3), (40, 0.45), (40, 0.0)):
+        xy = torch.rand(count, 2, generator=generator) * 60
+        wh = torch.rand(count, 2, generator=generator) * 30 + 1
+        boxes = torch.cat([xy, xy + wh], 1)
+        scores = torch.rand(count, generator=generator)
+        assert nms(boxes, scores, threshold).tolist() == _greedy(boxes, scores, threshold)
 
 
 def test_nms_threshold_one_suppresses_nothing():

@@ -2,6 +2,7 @@
 
 from dataclasses import dataclass
 
+import numpy as np
 from pedmtl_ros.model.box_coding import box_iou
 import torch
 
@@ -21,12 +22,15 @@ def nms(boxes, scores, iou_threshold):
     order = scores.argsort(descending=True)
     if order.numel() == 0 or iou_threshold >= 1.0:
         return order
-    iou = box_iou(boxes[order], boxes[order])
-    keep = torch.ones(order.numel(), dtype=torch.bool, device=boxes.device)
+    ranked = boxes[order]
+    # [K, K]: may box j stay beside box i (by rank); the greedy pass runs in numpy, whose
+    # row operations cost a microsecond where a tensor's cost ten
+    compatible = (box_iou(ranked, ranked) <= iou_threshold).cpu().numpy()
+    keep = np.ones(order.numel(), dtype=bool)
     for i in range(order.numel()):
         if keep[i]:
-            keep[i + 1:] &= iou[i, i + 1:] <= iou_threshold
-    return order[keep]
+            keep[i + 1:] &= compatible[i, i + 1:]
+    return order[torch.from_numpy(keep).to(order.device)]
 
 
 def batched_nms(boxes, scores, labels, iou_threshold):
