@@ -355,6 +355,21 @@ def test_engine_warm_up_runs_every_path_and_changes_nothing(tiny_model, monkeypa
                                equal_nan=True)
 
 
+def _same_intention_after_reset(plain, chosen, frames):
+    # both engines from an empty window: the same pedestrians, p_cross within 1e-5
+    chosen.reset()
+    plain.reset()
+    for frame in frames:
+        a, b = plain.process(frame), chosen.process(frame)
+        chosen.wait_ahead()
+        got = {p.cell: p.p_cross for p in b.pedestrians}
+        want = {p.cell: p.p_cross for p in a.pedestrians}
+        assert got.keys() == want.keys() and want
+        if a.intent_ready:
+            assert max(abs(got[c] - want[c]) for c in want) < 1e-5
+    return b
+
+
 def test_engine_warm_up_chooses_the_faster_heads_and_keeps_the_outputs(tiny_model):
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
               'optimize': True}
@@ -368,16 +383,7 @@ def test_engine_warm_up_chooses_the_faster_heads_and_keeps_the_outputs(tiny_mode
         assert len(chosen.ring) == 0 and len(chosen.gates) == 0
         for want_parallel in (True, False):  # either way, the same outputs
             chosen.heads_parallel = want_parallel
-            chosen.reset()
-            plain.reset()
-            for frame in frames:
-                a, b = plain.process(frame), chosen.process(frame)
-                chosen.wait_ahead()
-                got = {p.cell: p.p_cross for p in b.pedestrians}
-                want = {p.cell: p.p_cross for p in a.pedestrians}
-                assert got.keys() == want.keys() and want
-                if a.intent_ready:
-                    assert max(abs(got[c] - want[c]) for c in want) < 1e-5
+            b = _same_intention_after_reset(plain, chosen, frames)
             if not want_parallel:  # one head after the other, in the caller's thread
                 assert b.timings['detector'][1] <= b.timings['intent'][0]
 
@@ -415,16 +421,7 @@ def test_engine_warm_up_chooses_the_faster_layout_and_keeps_the_outputs(
             chosen._set_layout(layout)
             assert all(w.is_contiguous(memory_format=torch.channels_last) == (
                 layout == 'channels_last') for w in weights)
-            chosen.reset()
-            plain.reset()
-            for frame in frames:
-                a, b = plain.process(frame), chosen.process(frame)
-                chosen.wait_ahead()
-                got = {p.cell: p.p_cross for p in b.pedestrians}
-                want = {p.cell: p.p_cross for p in a.pedestrians}
-                assert got.keys() == want.keys() and want
-                if a.intent_ready:
-                    assert max(abs(got[c] - want[c]) for c in want) < 1e-5
+            _same_intention_after_reset(plain, chosen, frames)
 
 
 def test_engine_heads_choice_is_rechecked_and_heals(tiny_model, monkeypatch):
