@@ -186,9 +186,10 @@ class StreamingEngine:
             threads (``False``: one after the other, each with all of them); kept in
             :attr:`heads_parallel`, which :meth:`warm_up` may change
         :param max_detections: the most detections kept per frame
-        :param optimize: run a copy of the model with batch norm folded into the convs, in
-            channels-last memory format, and keep each frame's first-layer ConvLSTM input
-            projection in a second ring so it is computed once instead of ``T`` times
+        :param optimize: run a copy of the model with batch norm folded into the convs, the
+            detector in channels-last memory format and the ConvLSTM in NCHW (or in the
+            format :meth:`warm_up` times faster), and keep each frame's first-layer ConvLSTM
+            input projection in a second ring so it is computed once instead of ``T`` times
             (outputs equal the reference within 1e-4)
         :param lookahead: with ``optimize``, once a frame's result is out, run the next
             window's first ``T - 1`` ConvLSTM steps (its frames are all in) in a background
@@ -445,6 +446,7 @@ class StreamingEngine:
             when heads were chosen, else ``None``
         """
         if choose_layout and self.optimize:
+            self._drop_ahead()  # no steps of an earlier frame may run while the format changes
             self._choose_layout(rounds)
         height, width = self.detector.input_size
         frame = torch.zeros((height, width, 3), dtype=torch.uint8).numpy()
