@@ -12,8 +12,8 @@ from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.data.bags import write_frames_bag
 from pedmtl_ros.model.multitask import MultitaskNet
 from pedmtl_ros.ros.demo import node_environment
-from pedmtl_ros.ros.soak import (latency_drift, parse_node_params, per_second, plot_soak,
-                                 rss_growth, rss_mb, summarize)
+from pedmtl_ros.ros.soak import (cpu_steal_s, latency_drift, parse_node_params, per_second,
+                                 plot_soak, rss_growth, rss_mb, summarize)
 import pytest
 from ros_harness import INSTALL, ros_env
 import torch
@@ -115,6 +115,19 @@ def test_rss_mb_reads_this_process():
     assert math.isnan(rss_mb(2 ** 22 + 12345))  # above pid_max: no such process
 
 
+def test_cpu_steal_s_reads_the_all_cpu_line(tmp_path):
+    stat = tmp_path / 'stat'
+    stat.write_text('cpu  10 0 5 100 0 0 0 250 0 0\ncpu0 5 0 2 50 0 0 0 125 0 0\n')
+    assert cpu_steal_s(stat) == 250 / os.sysconf('SC_CLK_TCK')
+    stat.write_text('cpu  10 0 5 100\n')  # a kernel without the field
+    assert cpu_steal_s(stat) is None
+    stat.write_text('intr 12 3\n')
+    assert cpu_steal_s(stat) is None
+    assert cpu_steal_s(tmp_path / 'missing') is None
+    here = cpu_steal_s()  # this machine's, when it is Linux
+    assert here is None or here >= 0
+
+
 def test_plot_soak_writes_two_panels(tmp_path):
     path = plot_soak(tmp_path / 'soak.png', [0, 1, 2], [10.0, 11.0, 11.0],
                      np.array([5.0, math.nan, 6.0]))
@@ -164,6 +177,12 @@ def test_run_soak_streams_through_the_node(tmp_path):
     assert 0 < summary['node_engine_ms_p50'] <= summary['node_latency_ms_p50']
     assert len(record['per_second']['rss_mb']) == 6
     assert len(record['per_second']['processing_ms']) == 6
+    # the host's share, each second and in all
+    steal = record['per_second']['steal_cpu_s']
+    assert len(steal) == 6 and all(v is None or v >= 0 for v in steal)
+    if None not in steal:
+        assert summary['steal_cpu_s'] == pytest.approx(sum(steal))
+        assert summary['steal_cpu_s_max_per_second'] == max(steal)
     assert any(v and v > 0 for v in record['per_second']['processing_ms'])
     assert all(v > 50 for v in record['per_second']['rss_mb'])
     assert (out / 'soak.png').is_file()

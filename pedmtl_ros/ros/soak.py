@@ -3,8 +3,10 @@
 
 The bag's images are replayed in a loop at a fixed rate and restamped with the current time,
 as a camera that never stops would stamp them. Every second the soak records the node's
-resident memory (``/proc/PID/status``), the frames sent and the clouds received, and the
-pipeline latency of each cloud (its arrival time minus its image stamp). At the end it judges
+resident memory (``/proc/PID/status``), the frames sent and the clouds received, the
+pipeline latency of each cloud (its arrival time minus its image stamp), and the CPU time a
+hypervisor took from this machine (``steal`` in ``/proc/stat``), which tells a burst of slow
+frames caused by the host from one caused by the node. At the end it judges
 three bars and writes ``soak.json`` and ``soak.png``:
 
 - memory: the resident set after warm-up grows by less than 5%;
@@ -20,6 +22,7 @@ three bars and writes ``soak.json`` and ``soak.png``:
 
 import json
 import math
+import os
 from pathlib import Path
 import tempfile
 import time
@@ -55,6 +58,28 @@ def rss_mb(pid):
     except (OSError, ValueError):
         pass
     return math.nan
+
+
+def cpu_steal_s(path='/proc/stat'):
+    """
+    Read the CPU time a hypervisor has taken from this machine since boot.
+
+    On a virtual machine, time the host gives to other guests while this one has work to do
+    is counted as ``steal``: the fifth figure after ``user nice system idle`` on the first
+    (all-CPU) line of ``/proc/stat``, in clock ticks.
+
+    :param path: the kernel's CPU statistics
+    :returns: seconds, summed over all CPUs, or ``None`` where the file or the field is
+        missing (not Linux, or a kernel without it)
+    """
+    try:
+        with open(path, encoding='ascii') as handle:
+            fields = handle.readline().split()
+        if fields[0] != 'cpu':
+            return None
+        return int(fields[8]) / os.sysconf('SC_CLK_TCK')
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def rss_growth(times, rss, warmup_s):
@@ -217,12 +242,13 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
                                  lambda _: viewed.__setitem__(0, viewed[0] + 1), 10)
     publisher = node.create_publisher(kind, topic, QoSProfile(
         depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
-    samples = {'t': [], 'rss_mb': [], 'sent': []}
+    samples = {'t': [], 'rss_mb': [], 'sent': [], 'steal_s': []}
     sent = 0
     alive = True
     try:
         wait_for_node(executor, node, publisher, process, node_log, startup_s)
         start[0] = time.monotonic()
+        stolen = cpu_steal_s()
         next_sample = 0.0
         while True:
             elapsed = time.monotonic() - start[0]
@@ -232,6 +258,10 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
                 samples['t'].append(elapsed)
                 samples['rss_mb'].append(rss_mb(process.pid))
                 samples['sent'].append(sent)
+                now_stolen = cpu_steal_s()
+                samples['steal_s'].append(None if None in (stolen, now_stolen)
+                                          else now_stolen - stolen)  # since the last sample
+                stolen = now_stolen
                 if int(next_sample) % 60 == 0 and next_sample:
                     log(f'soak {next_sample:.0f}/{seconds:.0f} s: rss '
                         f'{samples["rss_mb"][-1]:.0f} MB, {sent} sent, '
@@ -257,6 +287,10 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
                         diagnostics, processing)
     # the node's own line on its warm-up: how long, and the order its heads chose
     warm = [line.strip() for line in node_log if 'engine warm in' in line]
+    # CPU time the host took, all CPUs together: the whole run, and the most in one second
+    steal = [v for v in samples['steal_s'] if v is not None]
+    summary.update(steal_cpu_s=sum(steal) if steal else None,
+                   steal_cpu_s_max_per_second=max(steal) if steal else None)
     summary.update(node_alive_at_end=alive, node_exit_code=process.returncode,
                    node_params=dict(node_params or {}),
                    node_warm_up=warm[0][warm[0].index('engine warm in'):] if warm else None)
@@ -270,7 +304,8 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     record = {'summary': summary, 'per_second': {
         't': samples['t'], 'rss_mb': samples['rss_mb'], 'sent': samples['sent'],
         'latency_p95_ms': [None if math.isnan(v) else v for v in p95.tolist()],
-        'processing_ms': [None if math.isnan(v) else v for v in work.tolist()]}}
+        'processing_ms': [None if math.isnan(v) else v for v in work.tolist()],
+        'steal_cpu_s': samples['steal_s']}}
     (out_dir / 'soak.json').write_text(json.dumps(record, indent=2))
     plot_soak(out_dir / 'soak.png', samples['t'], samples['rss_mb'], p95, work)
     return summary
