@@ -65,8 +65,8 @@ def cpu_steal_s(path='/proc/stat'):
     Read the CPU time a hypervisor has taken from this machine since boot.
 
     On a virtual machine, time the host gives to other guests while this one has work to do
-    is counted as ``steal``: the fifth figure after ``user nice system idle`` on the first
-    (all-CPU) line of ``/proc/stat``, in clock ticks.
+    is counted as ``steal``: the eighth figure (after user, nice, system, idle, iowait, irq
+    and softirq) on the first, all-CPU line of ``/proc/stat``, in clock ticks.
 
     :param path: the kernel's CPU statistics
     :returns: seconds, summed over all CPUs, or ``None`` where the file or the field is
