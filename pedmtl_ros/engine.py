@@ -390,15 +390,10 @@ class StreamingEngine:
         tap = torch.zeros((1, self.detector.tap_channels) + tuple(self.detector.grid),
                           device=self.device).contiguous(memory_format=torch.channels_last)
         window = self.gates.data.unsqueeze(0)  # [1, T, 4 * hidden, H', W']
-
-        def ahead():
-            with torch.inference_mode():
-                states = head.advance(window[:, :t - 1])
-                return states, head.hidden_gates(states)
-
         with torch.inference_mode():
             if self.lookahead:
-                states, h_gates = self.ahead_pool.submit(ahead).result()
+                slots = torch.arange(t - 1, device=self.gates.data.device)
+                states, h_gates, _ = self.ahead_pool.submit(self._advance, slots).result()
                 newest = head.input_gates(tap).unsqueeze(1)  # [1, 1, 4 * hidden, H', W']
                 logits = head.readout(head.advance(newest, states, h_gates))
             else:
