@@ -97,15 +97,17 @@ def _check_bootstrap(labels, score_lists, groups, level):
         raise ValueError(f'level must be in (0, 1), got {level}')
 
 
-def _resampled_rows(groups, rounds, seed):
+def _resampled_rows(groups, rounds, seed, labels):
     """
     Draw the bootstrap's rounds: as many groups as there are, with replacement.
 
     :param groups: ``[N]`` hashable group keys
     :param rounds: how many rounds
     :param seed: the resampling seed
+    :param labels: ``[N]`` 0/1 int array: a round whose windows hold one class only is left
+        out (neither AUC nor balanced accuracy is defined there)
     :returns: ``(G, rows)``: the number of groups, and a generator of ``[M]`` window indices
-        per round (all the windows of each drawn group)
+        per kept round (all the windows of each drawn group)
     """
     keys = {}
     index = np.array([keys.setdefault(g, len(keys)) for g in groups])
@@ -115,7 +117,10 @@ def _resampled_rows(groups, rounds, seed):
         rng = np.random.default_rng(seed)
         for _ in range(rounds):
             chosen = rng.integers(0, len(members), len(members))
-            yield np.concatenate([members[g] for g in chosen])
+            rows = np.concatenate([members[g] for g in chosen])
+            positive = labels[rows] == 1
+            if positive.any() and not positive.all():
+                yield rows
     return len(members), draw()
 
 
@@ -157,12 +162,10 @@ def bootstrap_ci(labels, scores, groups, rounds=1000, level=0.95, seed=0, thresh
     labels = np.asarray(labels, dtype=np.int64)
     scores = np.asarray(scores, dtype=np.float64)
     predicted = scores >= threshold
-    count, draws = _resampled_rows(groups, rounds, seed)
+    count, draws = _resampled_rows(groups, rounds, seed, labels)
     aucs, balanced = [], []
     for rows in draws:
         y = labels[rows]
-        if (y == 1).all() or not (y == 1).any():
-            continue
         aucs.append(auc(y, scores[rows]))
         balanced.append(_balanced_accuracy(y, predicted[rows]))
     return {'auc': _percentiles(aucs, level),
@@ -201,12 +204,9 @@ def paired_bootstrap(labels, scores_a, scores_b, groups, rounds=1000, level=0.95
     metrics = {'auc': lambda rows, m: auc(labels[rows], scores[m][rows]),
                'balanced_accuracy': lambda rows, m: _balanced_accuracy(labels[rows],
                                                                        predicted[m][rows])}
-    count, draws = _resampled_rows(groups, rounds, seed)
+    count, draws = _resampled_rows(groups, rounds, seed, labels)
     differences = {name: [] for name in metrics}
     for rows in draws:
-        y = labels[rows]
-        if (y == 1).all() or not (y == 1).any():
-            continue
         for name, metric in metrics.items():
             differences[name].append(metric(rows, 1) - metric(rows, 0))
     everything = np.arange(len(labels))
