@@ -266,6 +266,7 @@ def cmd_train(args):
                          steps_per_epoch=args.steps_per_epoch, val_samples=args.val_samples,
                          schedule=args.schedule, device=args.device,
                          lstm_hidden=_widths(args.lstm_hidden), lstm_kernel=args.lstm_kernel,
+                         lstm_input_kernel=args.lstm_input_kernel, keep_head=args.keep_head,
                          intent_pool=args.intent_pool, iou_weight=args.iou_loss,
                          cache_dir=args.cache or '')
     result = train(args.root, args.out, config, init=args.init, resume=args.resume)
@@ -506,6 +507,13 @@ def build_parser():
                        help='learning rate: constant, or cosine decay to 0 (constant)')
     train.add_argument('--lstm-hidden', help='a fresh ConvLSTM head of these widths, e.g. 32,32')
     train.add_argument('--lstm-kernel', type=int, help='a fresh ConvLSTM head of this kernel')
+    train.add_argument('--lstm-input-kernel', type=int,
+                       help="a fresh ConvLSTM head with this kernel in its first layer's input "
+                            'convolution, the per-frame projection the engine keeps (0: as '
+                            '--lstm-kernel)')
+    train.add_argument('--keep-head', action='store_true',
+                       help="start a fresh head from --init's where the shapes allow (kernels "
+                            'centre-cropped or zero-padded) instead of at random')
     train.add_argument('--intent-pool', type=int,
                        help='a fresh ConvLSTM head on the tapped map pooled by this factor')
     train.add_argument('--iou-loss', type=float, default=0.0,

@@ -30,6 +30,7 @@ from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import (detection_samples, frame_step, FrameCache, split_videos,
                                     video_targets, window_samples)
 from pedmtl_ros.errors import InputError
+from pedmtl_ros.model.convlstm import transfer_head
 from pedmtl_ros.model.loss import intention_loss, region_loss, RegionLossConfig
 from pedmtl_ros.model.multitask import MultitaskNet
 from pedmtl_ros.progress import Progress
@@ -63,6 +64,11 @@ class TrainConfig:
     :param lstm_hidden: ConvLSTM widths of a fresh head (``None``: the init checkpoint's or
         the preset's)
     :param lstm_kernel: ConvLSTM kernel of a fresh head (``None``: as ``lstm_hidden``)
+    :param lstm_input_kernel: the kernel of a fresh head's first input convolution (``None``:
+        as ``lstm_hidden``; 0: ``lstm_kernel``)
+    :param keep_head: a fresh head, made because a head setting differs from the init
+        checkpoint's, starts from that checkpoint's head where the shapes allow
+        (:func:`~pedmtl_ros.model.convlstm.transfer_head`) instead of at random
     :param intent_pool: the tapped-map pooling of a fresh head (``None``: as
         ``lstm_hidden``)
     :param iou_weight: weight of the region loss's ``1 - GIoU`` box term
@@ -87,6 +93,8 @@ class TrainConfig:
     schedule: str = 'constant'
     lstm_hidden: tuple = None
     lstm_kernel: int = None
+    lstm_input_kernel: int = None
+    keep_head: bool = False
     intent_pool: int = None
     iou_weight: float = 0.0
     device: str = 'cpu'
@@ -200,7 +208,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
     torch.manual_seed(config.seed)
     start_epoch, rows, best = 0, [], math.inf
     head = {key: getattr(config, key)
-            for key in ('tap_layer', 'lstm_hidden', 'lstm_kernel', 'intent_pool')
+            for key in ('tap_layer', 'lstm_hidden', 'lstm_kernel', 'lstm_input_kernel',
+                        'intent_pool')
             if getattr(config, key) is not None}
     if resume:
         loaded = load_checkpoint(resume)
@@ -216,6 +225,11 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
             # the same detector, tapped elsewhere or with another head: a fresh head
             fresh = MultitaskNet(replace(model.config, **changes))
             fresh.detector.load_state_dict(model.detector.state_dict())
+            if config.keep_head:
+                taken = transfer_head(model.intent, fresh.intent)
+                if rank == 0:
+                    log(f'head: {len(taken)} of {len(fresh.intent.state_dict())} tensors '
+                        f'from {init}')
             model = fresh
     elif config.mode == 'auxiliary':
         raise ValueError('auxiliary training freezes a trained detector: pass --init CK')

@@ -5,6 +5,7 @@ import dataclasses
 from conftest import REPO, tiny_config
 from pedmtl_ros.config import config_dir, dds_profile_set, ModelConfig, preset, read_names
 from pedmtl_ros.errors import ConfigError
+from pedmtl_ros.model.multitask import MultitaskNet
 import pytest
 
 
@@ -22,7 +23,8 @@ def test_model_config_is_frozen():
 @pytest.mark.parametrize('change,message', [
     ({'class_names': ('car',)}, 'pedestrian'), ({'seq_len': 0}, 'seq_len'),
     ({'lstm_kernel': 2}, 'odd'), ({'lstm_hidden': ()}, 'lstm_hidden'),
-    ({'intent_pool': 0}, 'intent_pool'),
+    ({'intent_pool': 0}, 'intent_pool'), ({'lstm_input_kernel': 2}, 'lstm_input_kernel'),
+    ({'lstm_input_kernel': -1}, 'lstm_input_kernel'),
 ])
 def test_model_config_rejects_bad_values(change, message):
     with pytest.raises(ValueError, match=message):
@@ -34,6 +36,16 @@ def test_model_config_from_json_without_intent_pool_means_no_pooling():
     text = tiny_config(intent_pool=2).to_json().replace('"intent_pool": 2, ', '')
     assert 'intent_pool' not in text
     assert ModelConfig.from_json(text).intent_pool == 1
+
+
+def test_model_config_from_json_without_lstm_input_kernel_means_lstm_kernel():
+    text = tiny_config(lstm_input_kernel=1).to_json().replace('"lstm_input_kernel": 1, ', '')
+    assert 'lstm_input_kernel' not in text
+    config = ModelConfig.from_json(text)
+    assert config.lstm_input_kernel == 0
+    assert MultitaskNet(config).intent.cells[0].input_conv.kernel_size == (3, 3)
+    assert MultitaskNet(tiny_config(lstm_input_kernel=1)).intent.cells[0].input_conv.kernel_size \
+        == (1, 1)
 
 
 def test_model_config_from_json_rejects_unknown_keys():

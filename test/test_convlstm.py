@@ -1,6 +1,6 @@
 """The ConvLSTM intention head."""
 
-from pedmtl_ros.model.convlstm import ConvLSTMCell, ConvLSTMHead
+from pedmtl_ros.model.convlstm import ConvLSTMCell, ConvLSTMHead, transfer_head
 import pytest
 import torch
 
@@ -102,6 +102,58 @@ def test_convlstm_cell_zero_state_equals_explicit_zeros():
         torch.testing.assert_close(got, want, rtol=0, atol=0)
 
 
-def test_convlstm_cell_rejects_even_kernel():
+@pytest.mark.parametrize('kernel,input_kernel', [(2, None), (3, 2)])
+def test_convlstm_cell_rejects_even_kernel(kernel, input_kernel):
     with pytest.raises(ValueError, match='odd'):
-        ConvLSTMCell(2, 3, 2)
+        ConvLSTMCell(2, 3, kernel, input_kernel)
+
+
+def test_convlstm_head_input_kernel_shapes_the_first_input_convolution_only():
+    torch.manual_seed(0)
+    head = ConvLSTMHead(6, hidden=(4, 5), kernel=3, input_kernel=1).eval()
+    assert head.cells[0].input_conv.kernel_size == (1, 1)
+    assert head.cells[0].hidden_conv.kernel_size == (3, 3)
+    assert head.cells[1].input_conv.kernel_size == (3, 3)
+    seq = torch.randn(1, 4, 6, 3, 4)
+    # a 1x1 projection of each frame sees only its own cell
+    changed = seq.clone()
+    changed[:, -1, :, 0, 0] += 1.0
+    gates, moved = head.input_gates(seq[:, -1]), head.input_gates(changed[:, -1])
+    assert (gates - moved).abs().amax(dim=1).nonzero().tolist() == [[0, 0, 0]]
+    n, t = seq.shape[:2]
+    window = head.input_gates(seq.flatten(0, 1)).view(n, t, -1, 3, 4)
+    torch.testing.assert_close(head.forward_gates(window), head(seq))
+
+
+def test_transfer_head_copies_equal_shapes_and_recentres_kernels():
+    torch.manual_seed(0)
+    source = ConvLSTMHead(6, hidden=(4, 5), kernel=3)
+    small = ConvLSTMHead(6, hidden=(4, 5), kernel=3, input_kernel=1)
+    taken = transfer_head(source, small)
+    assert sorted(taken) == sorted(small.state_dict())
+    have, want = source.state_dict(), small.state_dict()
+    for name, tensor in want.items():
+        if name != 'cells.0.input_conv.weight':
+            assert torch.equal(tensor, have[name]), name
+    centre = have['cells.0.input_conv.weight'][..., 1:2, 1:2]
+    assert torch.equal(want['cells.0.input_conv.weight'], centre)
+    # back to 3x3: the centre taps, zeros around them
+    large = ConvLSTMHead(6, hidden=(4, 5), kernel=3)
+    transfer_head(small, large)
+    padded = large.state_dict()['cells.0.input_conv.weight']
+    assert torch.equal(padded[..., 1:2, 1:2], centre)
+    padded[..., 1, 1] = 0
+    assert not padded.any()
+
+
+def test_transfer_head_leaves_tensors_of_other_widths_fresh():
+    torch.manual_seed(0)
+    source = ConvLSTMHead(6, hidden=(4, 5), kernel=3)
+    target = ConvLSTMHead(6, hidden=(4, 7), kernel=3)
+    fresh = {k: v.clone() for k, v in target.state_dict().items()}
+    taken = transfer_head(source, target)
+    # the first layer, and the output's bias (one per anchor and intent, whatever the width)
+    assert set(taken) == {'cells.0.input_conv.weight', 'cells.0.input_conv.bias',
+                          'cells.0.hidden_conv.weight', 'out.bias'}
+    for name, tensor in target.state_dict().items():
+        assert torch.equal(tensor, source.state_dict()[name] if name in taken else fresh[name])

@@ -161,11 +161,11 @@ def test_engine_rejects_bad_image_and_device(tiny_model):
         StreamingEngine(tiny_model, device='tpu')
 
 
-@pytest.mark.parametrize('intent_pool', [1, 2])
-def test_engine_optimized_path_equals_reference(tiny_model, intent_pool):
-    if intent_pool != 1:
+@pytest.mark.parametrize('overrides', [{}, {'intent_pool': 2}, {'lstm_input_kernel': 1}])
+def test_engine_optimized_path_equals_reference(tiny_model, overrides):
+    if overrides:
         torch.manual_seed(0)
-        tiny_model = MultitaskNet(tiny_config(intent_pool=intent_pool))
+        tiny_model = MultitaskNet(tiny_config(**overrides))
         randomize_bn(tiny_model)
         tiny_model.eval()
     frames = _frames(9)

@@ -104,6 +104,23 @@ def test_train_auxiliary_builds_requested_head(tiny_set, tmp_path):
         assert torch.equal(before[key], value), key
 
 
+def test_train_keep_head_starts_a_changed_head_from_the_init_head(tiny_set, tmp_path):
+    _, init, _ = tiny_set
+    # a learning rate too small to move the weights: the head is where it started
+    _, last, logs = _run(tiny_set, tmp_path, 'keep', mode='auxiliary', epochs=1, lr=1e-12,
+                         steps_per_epoch=1, lstm_input_kernel=1, keep_head=True)
+    head = load_checkpoint(init)['model'].intent.state_dict()
+    got = last['model'].intent.state_dict()
+    assert last['model'].config.lstm_input_kernel == 1
+    assert f'head: {len(got)} of {len(got)} tensors from {init}' in logs
+    for name, tensor in got.items():
+        want = head[name]
+        if name == 'cells.0.input_conv.weight':
+            k = want.shape[-1] // 2
+            want = want[..., k:k + 1, k:k + 1]
+        torch.testing.assert_close(tensor, want, rtol=0, atol=1e-9, msg=name)
+
+
 def test_train_targets_drop_hidden_boxes_for_detection_only():
     boxes = np.array([[0.1, 0.2, 0.3, 0.6], [0.5, 0.1, 0.9, 0.4]], np.float32)
     video = VideoTargets('set01', 'video_0001', 640, 360, {0: boxes}, {0: np.array([0, 0])},

@@ -18,20 +18,24 @@ from torch.nn import functional
 class ConvLSTMCell(nn.Module):
     """One ConvLSTM layer (Shi et al. 2015) with gates ordered input, forget, output, cell."""
 
-    def __init__(self, in_channels, hidden, kernel):
+    def __init__(self, in_channels, hidden, kernel, input_kernel=None):
         """
         Create the input and hidden convolutions.
 
         :param in_channels: input channels
         :param hidden: hidden (and cell) channels
-        :param kernel: odd kernel size of both convolutions
+        :param kernel: odd kernel size of the hidden convolution, and of the input one unless
+            ``input_kernel`` is given
+        :param input_kernel: odd kernel size of the input convolution (``None``: ``kernel``)
         :raises ValueError: for an even kernel
         """
         super().__init__()
-        if kernel % 2 == 0:
-            raise ValueError(f'ConvLSTM kernel must be odd, got {kernel}')
+        input_kernel = kernel if input_kernel is None else input_kernel
+        if kernel % 2 == 0 or input_kernel % 2 == 0:
+            raise ValueError(f'ConvLSTM kernels must be odd, got {kernel} and {input_kernel}')
         self.hidden = hidden
-        self.input_conv = nn.Conv2d(in_channels, 4 * hidden, kernel, padding=kernel // 2)
+        self.input_conv = nn.Conv2d(in_channels, 4 * hidden, input_kernel,
+                                    padding=input_kernel // 2)
         self.hidden_conv = nn.Conv2d(hidden, 4 * hidden, kernel, padding=kernel // 2,
                                      bias=False)
 
@@ -63,7 +67,7 @@ class ConvLSTMHead(nn.Module):
     """Three stacked ConvLSTM layers and a 1x1 conv to per-anchor intention logits."""
 
     def __init__(self, in_channels, hidden=(64, 64, 64), kernel=3, num_anchors=5,
-                 num_intents=2, pool=1):
+                 num_intents=2, pool=1, input_kernel=None):
         """
         Create the layers.
 
@@ -73,7 +77,9 @@ class ConvLSTMHead(nn.Module):
         :param num_anchors: ``A`` of the detector
         :param num_intents: ``N_I`` (2: not crossing, crossing)
         :param pool: the average-pooling factor of the tapped map (1: none, the paper)
-        :raises ValueError: for an empty ``hidden`` or a ``pool`` below 1
+        :param input_kernel: odd kernel size of the first layer's input convolution, whose
+            projection of each frame the engine keeps (``None``: ``kernel``)
+        :raises ValueError: for an empty ``hidden``, a ``pool`` below 1 or an even kernel
         """
         super().__init__()
         if not hidden:
@@ -82,8 +88,9 @@ class ConvLSTMHead(nn.Module):
             raise ValueError(f'ConvLSTMHead pool must be >= 1, got {pool}')
         self.pool = int(pool)
         channels = (in_channels,) + tuple(hidden)
-        self.cells = nn.ModuleList(ConvLSTMCell(channels[i], channels[i + 1], kernel)
-                                   for i in range(len(hidden)))
+        self.cells = nn.ModuleList(
+            ConvLSTMCell(channels[i], channels[i + 1], kernel, input_kernel if i == 0 else None)
+            for i in range(len(hidden)))
         self.num_anchors = num_anchors
         self.num_intents = num_intents
         self.out = nn.Conv2d(hidden[-1], num_anchors * num_intents, 1)
@@ -170,3 +177,46 @@ class ConvLSTMHead(nn.Module):
         n, t = sequence.shape[:2]
         gates = self.input_gates(sequence.flatten(0, 1))  # [N*T, 4*hid, H/pool, W/pool]
         return self.forward_gates(gates.view(n, t, *gates.shape[1:]))
+
+
+def transfer_head(source, target):
+    """
+    Start a head from another's weights, where their shapes allow.
+
+    A tensor of the same shape is copied. A convolution whose kernel alone differs takes
+    the source's kernel centre-cropped (a larger source) or zero-padded around it (a
+    smaller one): a 3x3 input convolution becomes the 1x1 of its centre taps. Others keep
+    their fresh values.
+
+    :param source: the trained :class:`ConvLSTMHead`
+    :param target: the fresh :class:`ConvLSTMHead`, changed in place
+    :returns: the names of the tensors taken from ``source``
+    """
+    theirs, ours = source.state_dict(), target.state_dict()
+    taken = []
+    for name, tensor in ours.items():
+        other = theirs.get(name)
+        if other is None or other.dim() != tensor.dim():
+            continue
+        if other.shape == tensor.shape:
+            ours[name] = other.clone()
+        elif other.dim() == 4 and other.shape[:2] == tensor.shape[:2]:
+            ours[name] = _recentred(other, tensor.shape[2:])
+        else:
+            continue
+        taken.append(name)
+    target.load_state_dict(ours)
+    return taken
+
+
+def _recentred(weight, kernel):
+    # [O, I, k, k] -> [O, I, *kernel]: the centres aligned, cropped or zero-padded
+    out = weight.new_zeros(*weight.shape[:2], *kernel)
+    source, target = [slice(None)] * 2, [slice(None)] * 2
+    for have, want in zip(weight.shape[2:], kernel):
+        start = abs(have - want) // 2
+        size = min(have, want)
+        (source if have > want else target).append(slice(start, start + size))
+        (target if have > want else source).append(slice(0, size))
+    out[tuple(target)] = weight[tuple(source)]
+    return out

@@ -39,7 +39,8 @@ class MultitaskNet(nn.Module):
                                                     f'not divide the {grid} grid')
         self.intent = ConvLSTMHead(self.detector.tap_channels, config.lstm_hidden,
                                    config.lstm_kernel, self.detector.num_anchors,
-                                   config.num_intents, config.intent_pool)
+                                   config.num_intents, config.intent_pool,
+                                   config.lstm_input_kernel or None)
 
     def freeze_detector(self):
         """Freeze the primary network for auxiliary training (batch-norm statistics too)."""
