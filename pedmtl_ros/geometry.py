@@ -71,13 +71,16 @@ def ground_points(u, v, intrinsics, height_m, pitch_deg):
     :returns: ``[K, 3]`` float32 ``x, y, z`` in metres in the camera optical frame (x right,
         y down, z forward)
     """
+    # on Python floats: the node calls this right after the network for a few pedestrians,
+    # where each numpy call costs more than the arithmetic (0.09 -> 0.03 ms for three)
     fx, fy, cx, cy = intrinsics
-    u = np.asarray(u, dtype=np.float64)
-    v = np.asarray(v, dtype=np.float64)
-    ray = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1)  # [K, 3]
     down = math.radians(-pitch_deg)
-    # the ray's downward component in a level frame; the ground lies height_m below
-    drop = ray[:, 1] * math.cos(down) + ray[:, 2] * math.sin(down)
-    with np.errstate(divide='ignore', invalid='ignore'):
-        scale = np.where(drop > 1e-6, height_m / drop, np.nan)
-    return (ray * scale[:, None]).astype(np.float32)
+    cos_down, sin_down = math.cos(down), math.sin(down)
+    points = []
+    for column, row in zip(np.asarray(u, np.float64).tolist(), np.asarray(v, np.float64).tolist()):
+        x, y = (column - cx) / fx, (row - cy) / fy  # the ray (x, y, 1)
+        # its downward component in a level frame; the ground lies height_m below
+        drop = y * cos_down + sin_down
+        scale = height_m / drop if drop > 1e-6 else math.nan
+        points.append((x * scale, y * scale, scale))
+    return np.array(points, dtype=np.float32).reshape(-1, 3)

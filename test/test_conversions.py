@@ -5,6 +5,7 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 from pedmtl_ros.errors import MessageError
+from pedmtl_ros.ros import conversions
 from pedmtl_ros.ros.conversions import (cloud_to_table, compressed_to_rgb, image_to_rgb,
                                         make_header, rgb_to_image, seconds_to_stamp,
                                         stamp_to_seconds, table_to_cdr, table_to_cloud)
@@ -77,8 +78,13 @@ def test_image_to_rgb_rejects_bad_messages(change, message):
     assert '\n' not in str(info.value)
 
 
+@pytest.mark.parametrize('rgb_flag', [True, False])
 @pytest.mark.parametrize('ext', ['.png', '.jpg'])
-def test_compressed_to_rgb_decodes_png_and_jpeg(ext):
+def test_compressed_to_rgb_decodes_png_and_jpeg(ext, rgb_flag, monkeypatch):
+    if not rgb_flag:  # an OpenCV without IMREAD_COLOR_RGB: decoded BGR, then converted
+        monkeypatch.setattr(conversions, 'IMREAD_RGB', None)
+    elif conversions.IMREAD_RGB is None:
+        pytest.skip('this OpenCV has no IMREAD_COLOR_RGB')
     rgb = np.zeros((16, 24, 3), np.uint8)
     rgb[:, :12] = (255, 0, 0)
     ok, data = cv2.imencode(ext, rgb[..., ::-1])
