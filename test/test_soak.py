@@ -137,6 +137,14 @@ def test_plot_soak_writes_two_panels(tmp_path):
                                     np.array([5.0, math.nan, 6.0]), np.array([3.0, 4.0, 4.0]))))
     assert both.shape == image.shape
     assert (both[420:] != image[420:]).any()  # the processing line is drawn
+    stolen = cv2.imread(str(plot_soak(tmp_path / 'steal.png', [0, 1, 2], [10.0, 11.0, 11.0],
+                                      np.array([5.0, math.nan, 6.0]), np.array([3.0, 4.0, 4.0]),
+                                      [0.001, None, 0.02])))
+    assert (stolen[420:] != both[420:]).any()  # the steal line is drawn
+    unknown = cv2.imread(str(plot_soak(tmp_path / 'unknown.png', [0, 1, 2], [10.0, 11.0, 11.0],
+                                       np.array([5.0, math.nan, 6.0]), np.array([3.0, 4.0, 4.0]),
+                                       [None, None, None])))
+    assert (unknown == both).all()  # no steal figures: no line, no legend entry
 
 
 def test_run_soak_streams_through_the_node(tmp_path):

@@ -307,7 +307,8 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
         'processing_ms': [None if math.isnan(v) else v for v in work.tolist()],
         'steal_cpu_s': samples['steal_s']}}
     (out_dir / 'soak.json').write_text(json.dumps(record, indent=2))
-    plot_soak(out_dir / 'soak.png', samples['t'], samples['rss_mb'], p95, work)
+    plot_soak(out_dir / 'soak.png', samples['t'], samples['rss_mb'], p95, work,
+              samples['steal_s'])
     return summary
 
 
@@ -377,9 +378,12 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
         'rss_ok': growth < RSS_GROWTH_BAR, 'latency_ok': last <= bound}
 
 
-def plot_soak(path, times, rss, p95, processing=None):
+def plot_soak(path, times, rss, p95, processing=None, steal=None):
     """
     Plot memory, and latency p95 beside the node's processing time, one panel each.
+
+    The host's steal time goes on the latency panel, in CPU-milliseconds a second, where a
+    burst of slow frames that it caused lines up with it.
 
     :param path: the PNG
     :param times: ``[S]`` seconds
@@ -387,15 +391,20 @@ def plot_soak(path, times, rss, p95, processing=None):
     :param p95: ``[S]`` ms (NaN where no cloud arrived)
     :param processing: ``[S]`` ms, the node's processing time per frame (NaN where its
         diagnostics had none), or ``None``
+    :param steal: ``[S]`` CPU-seconds a hypervisor took in each second (``None`` entries
+        where unknown), or ``None``
     :returns: the path
     """
     series = {'latency p95': (times, p95)}
     if processing is not None:
         series['node processing'] = (times, processing)
+    if steal is not None and any(v is not None for v in steal):
+        series['host steal, CPU-ms/s'] = (times, np.array(
+            [math.nan if v is None else 1e3 * v for v in steal], dtype=np.float64))
     with tempfile.TemporaryDirectory() as scratch:
         top = line_plot(Path(scratch) / 'rss.png', {'node RSS': (times, rss)}, 'seconds', 'MB',
                         'detector_node resident memory')
         bottom = line_plot(Path(scratch) / 'p95.png', series, 'seconds', 'ms',
-                           'pipeline latency p95 and processing time per second')
+                           'pipeline latency p95, processing time and steal per second')
         cv2.imwrite(str(path), np.vstack([cv2.imread(str(top)), cv2.imread(str(bottom))]))
     return path
