@@ -137,10 +137,11 @@ def compressed_to_rgb(msg, max_side=8192):
         raise MessageError(f'payload of {len(data)} bytes (format {msg.format!r}) is neither '
                            'PNG nor JPEG')
     _check_size(size[0], size[1], max_side)
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), IMREAD_RGB or cv2.IMREAD_COLOR)
+    rgb = IMREAD_RGB is not None
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), IMREAD_RGB if rgb else cv2.IMREAD_COLOR)
     if image is None:
         raise MessageError(f'corrupt {msg.format or "compressed"} payload ({len(data)} bytes)')
-    return image if IMREAD_RGB else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return image if rgb else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def rgb_to_image(rgb, header):
