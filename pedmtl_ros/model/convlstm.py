@@ -214,9 +214,8 @@ def _recentred(weight, kernel):
     out = weight.new_zeros(*weight.shape[:2], *kernel)
     source, target = [slice(None)] * 2, [slice(None)] * 2
     for have, want in zip(weight.shape[2:], kernel):
-        start = abs(have - want) // 2
-        size = min(have, want)
-        (source if have > want else target).append(slice(start, start + size))
-        (target if have > want else source).append(slice(0, size))
+        size = min(have, want)  # the centred window both share
+        source.append(slice((have - size) // 2, (have + size) // 2))
+        target.append(slice((want - size) // 2, (want + size) // 2))
     out[tuple(target)] = weight[tuple(source)]
     return out
