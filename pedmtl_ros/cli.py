@@ -266,7 +266,9 @@ def cmd_train(args):
                          steps_per_epoch=args.steps_per_epoch, val_samples=args.val_samples,
                          schedule=args.schedule, device=args.device,
                          lstm_hidden=_widths(args.lstm_hidden), lstm_kernel=args.lstm_kernel,
-                         lstm_input_kernel=args.lstm_input_kernel, keep_head=args.keep_head,
+                         lstm_input_kernel=args.lstm_input_kernel,
+                         lstm_deep_input_kernel=args.lstm_deep_input_kernel,
+                         keep_head=args.keep_head,
                          intent_pool=args.intent_pool, iou_weight=args.iou_loss,
                          cache_dir=args.cache or '')
     result = train(args.root, args.out, config, init=args.init, resume=args.resume)
@@ -510,6 +512,10 @@ def build_parser():
     train.add_argument('--lstm-input-kernel', type=int,
                        help="a fresh ConvLSTM head with this kernel in its first layer's input "
                             'convolution, the per-frame projection the engine keeps (0: as '
+                            '--lstm-kernel)')
+    train.add_argument('--lstm-deep-input-kernel', type=int,
+                       help="a fresh ConvLSTM head with this kernel in its deeper layers' input "
+                            "convolutions, which each frame's own step runs (0: as "
                             '--lstm-kernel)')
     train.add_argument('--keep-head', action='store_true',
                        help="start a fresh head from --init's where the shapes allow (kernels "

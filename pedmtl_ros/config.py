@@ -90,6 +90,8 @@ class ModelConfig:
     :param lstm_kernel: the ConvLSTM kernel size (odd)
     :param lstm_input_kernel: the kernel of the first layer's input convolution, the
         projection of each frame computed once and kept in the ring (odd; 0: ``lstm_kernel``)
+    :param lstm_deep_input_kernel: the kernel of the deeper layers' input convolutions, which
+        each frame's own step runs on the layer below's new state (odd; 0: ``lstm_kernel``)
     :param num_intents: ``N_I`` (2: not crossing, crossing)
     :param intent_pool: the ConvLSTM runs on the tapped map average-pooled by this factor and
         its logits are repeated back over the detector grid (1: the paper; 2 runs a stride-16
@@ -104,6 +106,7 @@ class ModelConfig:
     lstm_hidden: tuple = (64, 64, 64)
     lstm_kernel: int = 3
     lstm_input_kernel: int = 0
+    lstm_deep_input_kernel: int = 0
     num_intents: int = 2
     intent_pool: int = 1
     name: str = 'custom'
@@ -122,10 +125,10 @@ class ModelConfig:
             raise ValueError('seq_len and tap_layer must be >= 1 and num_intents must be 2')
         if not self.lstm_hidden or min(self.lstm_hidden) < 1 or self.lstm_kernel % 2 == 0:
             raise ValueError('lstm_hidden must be positive and lstm_kernel odd')
-        if self.lstm_input_kernel < 0 or (self.lstm_input_kernel and
-                                          self.lstm_input_kernel % 2 == 0):
-            raise ValueError(f'lstm_input_kernel must be odd or 0 (as lstm_kernel), got '
-                             f'{self.lstm_input_kernel}')
+        for key in ('lstm_input_kernel', 'lstm_deep_input_kernel'):
+            kernel = getattr(self, key)
+            if kernel < 0 or (kernel and kernel % 2 == 0):
+                raise ValueError(f'{key} must be odd or 0 (as lstm_kernel), got {kernel}')
         if self.intent_pool < 1:
             raise ValueError(f'intent_pool must be >= 1, got {self.intent_pool}')
 

@@ -66,6 +66,8 @@ class TrainConfig:
     :param lstm_kernel: ConvLSTM kernel of a fresh head (``None``: as ``lstm_hidden``)
     :param lstm_input_kernel: the kernel of a fresh head's first input convolution (``None``:
         as ``lstm_hidden``; 0: ``lstm_kernel``)
+    :param lstm_deep_input_kernel: the kernel of a fresh head's deeper input convolutions
+        (``None``: as ``lstm_hidden``; 0: ``lstm_kernel``)
     :param keep_head: a fresh head, made because a head setting differs from the init
         checkpoint's, starts from that checkpoint's head where the shapes allow
         (:func:`~pedmtl_ros.model.convlstm.transfer_head`) instead of at random
@@ -94,6 +96,7 @@ class TrainConfig:
     lstm_hidden: tuple = None
     lstm_kernel: int = None
     lstm_input_kernel: int = None
+    lstm_deep_input_kernel: int = None
     keep_head: bool = False
     intent_pool: int = None
     iou_weight: float = 0.0
@@ -209,7 +212,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
     start_epoch, rows, best = 0, [], math.inf
     head = {key: getattr(config, key)
             for key in ('tap_layer', 'lstm_hidden', 'lstm_kernel', 'lstm_input_kernel',
-                        'intent_pool')
+                        'lstm_deep_input_kernel', 'intent_pool')
             if getattr(config, key) is not None}
     if resume:
         loaded = load_checkpoint(resume)

@@ -93,9 +93,10 @@ def test_bench_measures_every_variant(tmp_path):
     assert result['flops'] == count_flops(MultitaskNet(tiny_config()))
 
 
-@pytest.mark.parametrize('input_kernel', [0, 1])
-def test_count_flops_runs_the_recurrence_over_the_whole_window(input_kernel):
-    config = tiny_config(seq_len=5, lstm_input_kernel=input_kernel)
+@pytest.mark.parametrize('input_kernel,deep_kernel', [(0, 0), (1, 0), (1, 1)])
+def test_count_flops_runs_the_recurrence_over_the_whole_window(input_kernel, deep_kernel):
+    config = tiny_config(seq_len=5, lstm_input_kernel=input_kernel,
+                         lstm_deep_input_kernel=deep_kernel)
     model = MultitaskNet(config)
     flops = count_flops(model)
     (h, w), k = model.detector.grid, config.lstm_kernel
@@ -108,7 +109,8 @@ def test_count_flops_runs_the_recurrence_over_the_whole_window(input_kernel):
     # the new frame's first projection once; every step: the deeper layers' input
     # convolutions, and the hidden ones after the first step (zero state); then the 1x1 out
     want = conv(inputs[0], 4 * hidden[0], input_kernel or k)
-    want += config.seq_len * sum(conv(c, 4 * n, k) for c, n in zip(inputs[1:], hidden[1:]))
+    want += config.seq_len * sum(conv(c, 4 * n, deep_kernel or k)
+                                 for c, n in zip(inputs[1:], hidden[1:]))
     want += (config.seq_len - 1) * sum(conv(n, 4 * n, k) for n in hidden)
     want += conv(hidden[-1], 2 * model.detector.num_anchors, 1)
     assert flops['intent_gflop'] * 1e9 == pytest.approx(want, rel=1e-12)

@@ -25,6 +25,8 @@ def test_model_config_is_frozen():
     ({'lstm_kernel': 2}, 'odd'), ({'lstm_hidden': ()}, 'lstm_hidden'),
     ({'intent_pool': 0}, 'intent_pool'), ({'lstm_input_kernel': 2}, 'lstm_input_kernel'),
     ({'lstm_input_kernel': -1}, 'lstm_input_kernel'),
+    ({'lstm_deep_input_kernel': 4}, 'lstm_deep_input_kernel'),
+    ({'lstm_deep_input_kernel': -3}, 'lstm_deep_input_kernel'),
 ])
 def test_model_config_rejects_bad_values(change, message):
     with pytest.raises(ValueError, match=message):
@@ -46,6 +48,18 @@ def test_model_config_from_json_without_lstm_input_kernel_means_lstm_kernel():
     assert MultitaskNet(config).intent.cells[0].input_conv.kernel_size == (3, 3)
     assert MultitaskNet(tiny_config(lstm_input_kernel=1)).intent.cells[0].input_conv.kernel_size \
         == (1, 1)
+
+
+def test_model_config_from_json_without_lstm_deep_input_kernel_means_lstm_kernel():
+    text = tiny_config(lstm_deep_input_kernel=1).to_json()
+    assert '"lstm_deep_input_kernel": 1, ' in text
+    config = ModelConfig.from_json(text.replace('"lstm_deep_input_kernel": 1, ', ''))
+    assert config.lstm_deep_input_kernel == 0
+    assert [c.input_conv.kernel_size for c in MultitaskNet(config).intent.cells[1:]] == \
+        [(3, 3)] * (len(config.lstm_hidden) - 1)
+    deep = MultitaskNet(tiny_config(lstm_deep_input_kernel=1)).intent.cells
+    assert [c.input_conv.kernel_size for c in deep] == \
+        [(3, 3)] + [(1, 1)] * (len(deep) - 1)
 
 
 def test_model_config_from_json_rejects_unknown_keys():

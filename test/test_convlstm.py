@@ -125,6 +125,28 @@ def test_convlstm_head_input_kernel_shapes_the_first_input_convolution_only():
     torch.testing.assert_close(head.forward_gates(window), head(seq))
 
 
+def test_convlstm_head_deep_input_kernel_shapes_the_deeper_input_convolutions_only():
+    torch.manual_seed(0)
+    head = ConvLSTMHead(6, hidden=(4, 5, 3), kernel=3, input_kernel=1,
+                        deep_input_kernel=1).eval()
+    kernels = [(c.input_conv.kernel_size, c.hidden_conv.kernel_size) for c in head.cells]
+    assert kernels == [((1, 1), (3, 3))] * 3
+    assert ConvLSTMHead(6, hidden=(4, 5), kernel=3, deep_input_kernel=1).cells[0] \
+        .input_conv.kernel_size == (3, 3)
+    # one step from zero state: every convolution 1x1, so a change at one cell stays there
+    seq = torch.randn(1, 1, 6, 3, 4)
+    changed = seq.clone()
+    changed[..., 1, 2] += 1.0
+    moved = (head(changed) - head(seq)).abs().amax(dim=(1, 2))[0]
+    assert moved.nonzero().tolist() == [[1, 2]]
+    # two steps: the 3x3 hidden convolutions carry it to the neighbours
+    seq2 = torch.randn(1, 2, 6, 3, 4)
+    changed2 = seq2.clone()
+    changed2[:, 0, :, 1, 2] += 1.0
+    moved2 = (head(changed2) - head(seq2)).abs().amax(dim=(1, 2))[0]
+    assert (moved2 > 0).sum() > 1
+
+
 def test_transfer_head_copies_equal_shapes_and_recentres_kernels():
     torch.manual_seed(0)
     source = ConvLSTMHead(6, hidden=(4, 5), kernel=3)

@@ -161,7 +161,8 @@ def test_engine_rejects_bad_image_and_device(tiny_model):
         StreamingEngine(tiny_model, device='tpu')
 
 
-@pytest.mark.parametrize('overrides', [{}, {'intent_pool': 2}, {'lstm_input_kernel': 1}])
+@pytest.mark.parametrize('overrides', [{}, {'intent_pool': 2}, {'lstm_input_kernel': 1},
+                                       {'lstm_input_kernel': 1, 'lstm_deep_input_kernel': 1}])
 def test_engine_optimized_path_equals_reference(tiny_model, overrides):
     if overrides:
         torch.manual_seed(0)
@@ -199,7 +200,13 @@ def test_engine_optimized_path_equals_reference(tiny_model, overrides):
     assert any(getattr(layer, 'bn', None) is not None for layer in tiny_model.modules())
 
 
-def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model):
+@pytest.mark.parametrize('overrides', [{}, {'lstm_input_kernel': 1, 'lstm_deep_input_kernel': 1}])
+def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model, overrides):
+    if overrides:
+        torch.manual_seed(0)
+        tiny_model = MultitaskNet(tiny_config(**overrides))
+        randomize_bn(tiny_model)
+        tiny_model.eval()
     frames = _frames(12)
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
               'optimize': True}

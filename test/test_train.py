@@ -104,18 +104,25 @@ def test_train_auxiliary_builds_requested_head(tiny_set, tmp_path):
         assert torch.equal(before[key], value), key
 
 
-def test_train_keep_head_starts_a_changed_head_from_the_init_head(tiny_set, tmp_path):
+@pytest.mark.parametrize('kernels,cut', [
+    ({'lstm_input_kernel': 1}, {'cells.0.input_conv.weight'}),
+    ({'lstm_deep_input_kernel': 1}, {'cells.1.input_conv.weight', 'cells.2.input_conv.weight'}),
+])
+def test_train_keep_head_starts_a_changed_head_from_the_init_head(tiny_set, tmp_path, kernels,
+                                                                  cut):
     _, init, _ = tiny_set
     # a learning rate too small to move the weights: the head is where it started
     _, last, logs = _run(tiny_set, tmp_path, 'keep', mode='auxiliary', epochs=1, lr=1e-12,
-                         steps_per_epoch=1, lstm_input_kernel=1, keep_head=True)
+                         steps_per_epoch=1, keep_head=True, **kernels)
     head = load_checkpoint(init)['model'].intent.state_dict()
     got = last['model'].intent.state_dict()
-    assert last['model'].config.lstm_input_kernel == 1
+    for key, value in kernels.items():
+        assert getattr(last['model'].config, key) == value
     assert f'head: {len(got)} of {len(got)} tensors from {init}' in logs
+    assert {name for name in got if got[name].shape != head[name].shape} == cut
     for name, tensor in got.items():
         want = head[name]
-        if name == 'cells.0.input_conv.weight':
+        if name in cut:
             k = want.shape[-1] // 2
             want = want[..., k:k + 1, k:k + 1]
         torch.testing.assert_close(tensor, want, rtol=0, atol=1e-9, msg=name)

@@ -67,7 +67,7 @@ class ConvLSTMHead(nn.Module):
     """Three stacked ConvLSTM layers and a 1x1 conv to per-anchor intention logits."""
 
     def __init__(self, in_channels, hidden=(64, 64, 64), kernel=3, num_anchors=5,
-                 num_intents=2, pool=1, input_kernel=None):
+                 num_intents=2, pool=1, input_kernel=None, deep_input_kernel=None):
         """
         Create the layers.
 
@@ -79,6 +79,8 @@ class ConvLSTMHead(nn.Module):
         :param pool: the average-pooling factor of the tapped map (1: none, the paper)
         :param input_kernel: odd kernel size of the first layer's input convolution, whose
             projection of each frame the engine keeps (``None``: ``kernel``)
+        :param deep_input_kernel: odd kernel size of the deeper layers' input convolutions,
+            which a frame's own step runs after its trunk (``None``: ``kernel``)
         :raises ValueError: for an empty ``hidden``, a ``pool`` below 1 or an even kernel
         """
         super().__init__()
@@ -89,7 +91,8 @@ class ConvLSTMHead(nn.Module):
         self.pool = int(pool)
         channels = (in_channels,) + tuple(hidden)
         self.cells = nn.ModuleList(
-            ConvLSTMCell(channels[i], channels[i + 1], kernel, input_kernel if i == 0 else None)
+            ConvLSTMCell(channels[i], channels[i + 1], kernel,
+                         input_kernel if i == 0 else deep_input_kernel)
             for i in range(len(hidden)))
         self.num_anchors = num_anchors
         self.num_intents = num_intents

@@ -40,7 +40,8 @@ class MultitaskNet(nn.Module):
         self.intent = ConvLSTMHead(self.detector.tap_channels, config.lstm_hidden,
                                    config.lstm_kernel, self.detector.num_anchors,
                                    config.num_intents, config.intent_pool,
-                                   config.lstm_input_kernel or None)
+                                   config.lstm_input_kernel or None,
+                                   config.lstm_deep_input_kernel or None)
 
     def freeze_detector(self):
         """Freeze the primary network for auxiliary training (batch-norm statistics too)."""
