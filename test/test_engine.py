@@ -63,6 +63,16 @@ def test_feature_ring_latest_is_a_view_of_the_newest_slot():
     assert latest.item() == 8.0  # capacity pushes later, the slot is reused
 
 
+def _variant(tiny_model, overrides):
+    # the tiny model, or one of another config with random batch-norm statistics
+    if not overrides:
+        return tiny_model
+    torch.manual_seed(0)
+    model = MultitaskNet(tiny_config(**overrides))
+    randomize_bn(model)
+    return model.eval()
+
+
 def _frames(n, seed=0):
     rng = np.random.default_rng(seed)
     return [rng.integers(0, 256, (120, 200, 3), dtype=np.uint8) for _ in range(n)]
@@ -164,11 +174,7 @@ def test_engine_rejects_bad_image_and_device(tiny_model):
 @pytest.mark.parametrize('overrides', [{}, {'intent_pool': 2}, {'lstm_input_kernel': 1},
                                        {'lstm_input_kernel': 1, 'lstm_deep_input_kernel': 1}])
 def test_engine_optimized_path_equals_reference(tiny_model, overrides):
-    if overrides:
-        torch.manual_seed(0)
-        tiny_model = MultitaskNet(tiny_config(**overrides))
-        randomize_bn(tiny_model)
-        tiny_model.eval()
+    tiny_model = _variant(tiny_model, overrides)
     frames = _frames(9)
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000}
     with StreamingEngine(tiny_model, **kwargs) as ref, \
@@ -202,11 +208,7 @@ def test_engine_optimized_path_equals_reference(tiny_model, overrides):
 
 @pytest.mark.parametrize('overrides', [{}, {'lstm_input_kernel': 1, 'lstm_deep_input_kernel': 1}])
 def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model, overrides):
-    if overrides:
-        torch.manual_seed(0)
-        tiny_model = MultitaskNet(tiny_config(**overrides))
-        randomize_bn(tiny_model)
-        tiny_model.eval()
+    tiny_model = _variant(tiny_model, overrides)
     frames = _frames(12)
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
               'optimize': True}
