@@ -349,7 +349,8 @@ def cmd_soak(args):
     from pedmtl_ros.ros.soak import parse_node_params, run_soak
     summary = run_soak(args.bag, args.out, args.seconds, args.rate, args.warmup,
                        args.checkpoint, annotated=args.annotated,
-                       node_params=parse_node_params(args.param))
+                       node_params=parse_node_params(args.param),
+                       size=_size(args.size) if args.size else None)
     print(format_summary(summary, 'soak summary'))
     print(f'wrote {Path(args.out) / "soak.json"} and {Path(args.out) / "soak.png"}')
     return 0 if summary['passed'] else 1
@@ -574,6 +575,8 @@ def build_parser():
                       help='also subscribe to /pedestrians/image_annotated, as RViz would')
     soak.add_argument('--param', action='append', default=[], metavar='NAME:=VALUE',
                       help='a detector_node parameter, e.g. lookahead:=false (repeatable)')
+    soak.add_argument('--size', metavar='WxH',
+                      help="rescale the bag's images to this size first, e.g. 1920x1080")
     soak.set_defaults(func=cmd_soak)
 
     bench = verbs.add_parser('bench', help='latency of single shot against sequential')

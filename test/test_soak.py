@@ -13,7 +13,7 @@ from pedmtl_ros.data.bags import write_frames_bag
 from pedmtl_ros.model.multitask import MultitaskNet
 from pedmtl_ros.ros.demo import node_environment
 from pedmtl_ros.ros.soak import (cpu_steal_s, latency_drift, parse_node_params, per_second,
-                                 plot_soak, rss_growth, rss_mb, summarize)
+                                 plot_soak, resize_images, rss_growth, rss_mb, summarize)
 import pytest
 from ros_harness import INSTALL, ros_env
 import torch
@@ -179,6 +179,9 @@ def test_run_soak_streams_through_the_node(tmp_path):
     assert '; ConvLSTM ' in summary['node_warm_up']  # its layout is chosen all the same
     assert 'remap rule' not in done.stderr  # nor did rcl read it off the soak's command line
     assert summary['images_sent'] == pytest.approx(180, abs=3)
+    # what was sent: the bag's own size, 640x360 bgr8
+    assert (summary['image_width'], summary['image_height']) == (640, 360)
+    assert summary['image_kib_mean'] == pytest.approx(640 * 360 * 3 / 1024)
     assert summary['clouds_received'] > 30  # sampled at 10 fps for 6 s
     # the viewer's subscription makes the node annotate and publish its frames too
     assert summary['annotated_images_received'] > 20
@@ -203,3 +206,35 @@ def test_parse_node_params_keeps_values_verbatim_and_rejects_bare_names():
         parse_node_params(['lookahead'])
     with pytest.raises(ValueError, match='is not NAME:=VALUE'):
         parse_node_params([':=1'])
+
+
+def test_resize_images_rescales_compressed_and_raw_keeping_headers():
+    from pedmtl_ros.ros.conversions import compressed_to_rgb, image_to_rgb
+    from sensor_msgs.msg import CompressedImage, Image
+    from std_msgs.msg import Header
+    # a smooth gradient, so that a resize and a JPEG round trip keep it recognisable
+    ramp = np.linspace(0, 255, 80, dtype=np.uint8)
+    rgb = np.stack([np.tile(ramp, (60, 1)), np.tile(ramp[::-1], (60, 1)),
+                    np.full((60, 80), 128, np.uint8)], axis=-1)
+    header = Header(frame_id='camera')
+    header.stamp.sec = 7
+    jpeg = CompressedImage(header=header, format='jpeg',
+                           data=cv2.imencode('.jpg', rgb[..., ::-1])[1].tobytes())
+    png = CompressedImage(header=header, format='rgb8; png compressed',
+                          data=cv2.imencode('.png', rgb[..., ::-1])[1].tobytes())
+    raw = Image(header=header, height=60, width=80, encoding='rgb8', step=240,
+                data=rgb.tobytes())
+    out = resize_images([jpeg, png, raw], (160, 120))
+    assert [type(m) for m in out] == [CompressedImage, CompressedImage, Image]
+    assert all(m.header == header for m in out)
+    assert [m.format for m in out[:2]] == ['jpeg', 'rgb8; png compressed']
+    assert bytes(out[0].data[:2]) == b'\xff\xd8' and bytes(out[1].data[:4]) == b'\x89PNG'
+    assert out[2].encoding == 'bgr8'
+    want = cv2.resize(rgb, (160, 120), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(compressed_to_rgb(out[1]), want)  # PNG is lossless
+    np.testing.assert_array_equal(image_to_rgb(out[2]), want)
+    assert np.abs(compressed_to_rgb(out[0]).astype(int) - want).mean() < 3
+    assert resize_images([], (160, 120)) == []
+    for size in ((0, 120), (160, 9000), (160,)):
+        with pytest.raises(ValueError, match='width, height'):
+            resize_images([raw], size)

@@ -32,6 +32,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from pedmtl_ros.errors import InputError
 from pedmtl_ros.plotting import line_plot
+from pedmtl_ros.ros import conversions
 from pedmtl_ros.ros.conversions import stamp_to_seconds
 from pedmtl_ros.ros.demo import launch_node, stop_node, wait_for_node
 import rclpy
@@ -164,6 +165,40 @@ def _image_messages(bag):
     return images[0].topic, kind, [deserialize_message(raw, kind) for raw in data]
 
 
+def resize_images(images, size):
+    """
+    Rescale a bag's images, as a camera of another resolution would send them.
+
+    Compressed images are decoded, resized (bilinear) and encoded again in their own format
+    (JPEG at quality 90, or PNG); raw ones come back as ``bgr8``.
+
+    :param images: ``sensor_msgs/CompressedImage`` or ``sensor_msgs/Image`` messages
+    :param size: ``(width, height)``
+    :returns: new messages of the same type, with the same headers, in order
+    :raises ValueError: for a side below 1 or above 8192
+    :raises MessageError: for an image the node could not decode either
+    """
+    if len(size) != 2 or not all(1 <= int(side) <= 8192 for side in size):
+        raise ValueError(f'image size {tuple(size)} must be (width, height), each 1 to 8192')
+    size = (int(size[0]), int(size[1]))
+    out = []
+    for msg in images:
+        if isinstance(msg, CompressedImage):
+            rgb = conversions.compressed_to_rgb(msg)
+        else:
+            rgb = conversions.image_to_rgb(msg)
+        rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_LINEAR)
+        if isinstance(msg, CompressedImage):
+            png = 'png' in msg.format.lower()
+            ok, data = cv2.imencode('.png' if png else '.jpg', rgb[..., ::-1],
+                                    [] if png else [cv2.IMWRITE_JPEG_QUALITY, 90])
+            out.append(CompressedImage(header=msg.header, format=msg.format,
+                                       data=data.tobytes()))
+        else:
+            out.append(conversions.rgb_to_image(rgb, msg.header))
+    return out
+
+
 def parse_node_params(items):
     """
     Read ``NAME:=VALUE`` node parameters, as ``ros2 run ... -p`` takes them.
@@ -182,7 +217,7 @@ def parse_node_params(items):
 
 
 def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoint=None,
-             startup_s=90.0, log=print, annotated=False, node_params=None):
+             startup_s=90.0, log=print, annotated=False, node_params=None, size=None):
     """
     Run the soak and write ``soak.json`` and ``soak.png``.
 
@@ -198,6 +233,8 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
         as a viewer such as RViz does, and count the images in ``annotated_images_received``
     :param node_params: further ``{name: value}`` node parameters (``-p name:=value``),
         recorded in the summary as ``node_params``
+    :param size: ``(width, height)`` to rescale the bag's images to first
+        (:func:`resize_images`; ``None``: as recorded)
     :returns: the summary dict (also in ``soak.json``); ``passed`` says whether all bars held
     :raises InputError: when the bag has no images or the node does not start
     """
@@ -205,6 +242,8 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     out_dir.mkdir(parents=True, exist_ok=True)
     warmup_s = max(5.0, 0.1 * seconds) if warmup_s is None else warmup_s
     topic, kind, images = _image_messages(bag)
+    if size is not None:
+        images = resize_images(images, size)
     params = {'transport': 'compressed' if kind is CompressedImage else 'raw'}
     if checkpoint:
         params['checkpoint'] = checkpoint
@@ -291,6 +330,12 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     steal = [v for v in samples['steal_s'] if v is not None]
     summary.update(steal_cpu_s=sum(steal) if steal else None,
                    steal_cpu_s_max_per_second=max(steal) if steal else None)
+    # what the node was sent: the images' size, and their mean size on the wire
+    first = images[0]
+    shape = conversions.compressed_to_rgb(first).shape if kind is CompressedImage else (
+        first.height, first.width)
+    summary.update(image_width=int(shape[1]), image_height=int(shape[0]),
+                   image_kib_mean=float(np.mean([len(m.data) for m in images])) / 1024.0)
     summary.update(node_alive_at_end=alive, node_exit_code=process.returncode,
                    node_params=dict(node_params or {}),
                    node_warm_up=warm[0][warm[0].index('engine warm in'):] if warm else None)
