@@ -1,7 +1,7 @@
 """Single-image inference helpers shared by the CLI and the streaming engine (no ROS)."""
 
-import cv2
 import numpy as np
+from pedmtl_ros.data.image import resize_frame
 from pedmtl_ros.model.box_coding import decode_region
 from pedmtl_ros.model.postprocess import postprocess
 import torch
@@ -24,7 +24,7 @@ def resolve_device(name):
 
 def preprocess(image, input_size, device='cpu'):
     """
-    Resize an RGB image to the network input, as Darknet's ``resize_image`` (bilinear).
+    Resize an RGB image to the network input, as the training frames are resized.
 
     :param image: ``[H, W, 3]`` uint8 RGB
     :param input_size: ``(height, width)`` of the network input
@@ -34,10 +34,7 @@ def preprocess(image, input_size, device='cpu'):
     """
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or min(image.shape) < 1:
         raise ValueError(f'expected a [H, W, 3] uint8 image, got {image.dtype} {image.shape}')
-    height, width = input_size
-    if image.shape[:2] != (height, width):
-        image = cv2.resize(image, (width, height), interpolation=cv2.INTER_LINEAR)
-    tensor = torch.from_numpy(np.ascontiguousarray(image)).to(device)
+    tensor = torch.from_numpy(np.ascontiguousarray(resize_frame(image, input_size))).to(device)
     # [H, W, 3] -> [3, H, W]
     return tensor.permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
 

@@ -1,6 +1,7 @@
 """Single-image helpers: device names, preprocessing, detection in source pixels."""
 
 import numpy as np
+from pedmtl_ros.data.image import resize_frame
 from pedmtl_ros.inference import detect, preprocess, resolve_device
 import pytest
 import torch
@@ -23,6 +24,14 @@ def test_preprocess_resizes_and_scales_rgb():
     assert x[0, 0].min() == 1.0 and x[0, 1:].max() == 0.0
 
 
+def test_preprocess_resizes_as_the_training_frames_are():
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (90, 160, 3), dtype=np.uint8)
+    x = preprocess(image, (30, 40))
+    want = torch.from_numpy(resize_frame(image, (30, 40))).permute(2, 0, 1).float() / 255.0
+    torch.testing.assert_close(x[0], want, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize('bad', [np.zeros((4, 4), np.uint8), np.zeros((4, 4, 3), np.float32),
                                  np.zeros((0, 4, 3), np.uint8), np.zeros((4, 4, 4), np.uint8)])
 def test_preprocess_rejects_bad_images(bad):
@@ -32,7 +41,7 @@ def test_preprocess_rejects_bad_images(bad):
 
 def test_detect_scales_boxes_to_source(tiny_model):
     small = np.random.default_rng(0).integers(0, 256, (64, 96, 3), dtype=np.uint8)
-    big = small.repeat(2, axis=0).repeat(2, axis=1)  # bilinear 2x downscale restores small
+    big = small.repeat(2, axis=0).repeat(2, axis=1)  # an area 2x downscale restores small
     a = detect(tiny_model.detector, small, 0.0, 1.0, max_detections=1000)
     b = detect(tiny_model.detector, big, 0.0, 1.0, max_detections=1000)
     assert a.boxes.shape == (480, 4)

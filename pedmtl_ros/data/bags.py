@@ -25,6 +25,7 @@ import tempfile
 import cv2
 import numpy as np
 from pedmtl_ros.data import pie
+from pedmtl_ros.data.image import resize_frame
 from pedmtl_ros.errors import InputError
 from pedmtl_ros.geometry import ground_points, PIE_CALIBRATION, scale_intrinsics
 from pedmtl_ros.progress import Progress
@@ -157,8 +158,7 @@ def write_frames_bag(out, frames, compressed=False, truth=None, calibration=PIE_
             for offset, rgb in enumerate(frames):
                 index = first_frame + offset
                 header, nanos = _header(store, index / fps)
-                bgr = cv2.resize(np.ascontiguousarray(rgb[..., ::-1]), BAG_SIZE[::-1],
-                                 interpolation=cv2.INTER_AREA)
+                bgr = resize_frame(np.ascontiguousarray(rgb[..., ::-1]), BAG_SIZE)
                 if compressed:
                     ok, jpeg = cv2.imencode('.jpg', bgr, [cv2.IMWRITE_JPEG_QUALITY, 90])
                     msg = store.types['sensor_msgs/msg/CompressedImage'](

@@ -12,11 +12,11 @@ import hashlib
 import os
 from pathlib import Path
 
-import cv2
 import numpy as np
 from pedmtl_ros.config import PIE_CLASSES
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.bags import read_clip
+from pedmtl_ros.data.image import resize_frame
 from pedmtl_ros.errors import InputError
 
 LABEL_TO_CLASS = {name: index for index, name in enumerate(PIE_CLASSES)}
@@ -83,9 +83,7 @@ class FrameCache:
             rows = []
             for index, rgb in enumerate(read_clip(clip)):
                 if index % self.step == 0:
-                    if rgb.shape[:2] != self.size:
-                        rgb = cv2.resize(rgb, self.size[::-1], interpolation=cv2.INTER_AREA)
-                    rows.append(rgb)
+                    rows.append(resize_frame(rgb, self.size))
             tmp = path.with_suffix(f'.{os.getpid()}.tmp')
             with open(tmp, 'wb') as handle:
                 np.save(handle, np.stack(rows))
