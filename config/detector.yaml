@@ -39,6 +39,8 @@
     optimize: true
     # with optimize: once a frame is out, run the next window's first T - 1 ConvLSTM steps in the background, so a frame waits for one step (the same arithmetic; the work moves into the idle time between frames); a frame that comes while they have long to run runs its trunk beside them
     lookahead: true
+    # decode a compressed JPEG at 1/2, 1/4 or 1/8 of its size where that still covers the network input (faster for large images; boxes stay in its own pixels)
+    reduced_decode: true
     # largest accepted image width or height
     max_image_side: 8192
     # seconds between repeated warnings of one kind

@@ -484,14 +484,21 @@ class StreamingEngine:
             window = self.ring.ordered() if ready and not self.optimize else None
         return tap, cache, ready, window
 
-    def process(self, image):
+    def process(self, image, source_size=None):
         """
         Process one frame.
 
         :param image: ``[H, W, 3]`` uint8 RGB, any size (boxes come back in its pixels)
+        :param source_size: ``(height, width)`` of the frame ``image`` was decoded or scaled
+            from, to give boxes in its pixels instead (``None``: the image's own)
         :returns: a :class:`FrameResult`
-        :raises ValueError: when the image is not ``[H, W, 3]`` uint8
+        :raises ValueError: when the image is not ``[H, W, 3]`` uint8, or ``source_size`` is
+            not two positive sides
         """
+        if source_size is None:
+            source_size = image.shape[:2]
+        elif len(source_size) != 2 or min(source_size) < 1:
+            raise ValueError(f'source_size must be (height, width), got {source_size!r}')
         timings = {}
         beside = False
         if self._ahead is not None and not self._ahead.done():
@@ -547,7 +554,7 @@ class StreamingEngine:
             timings['ahead_wait'], self._ahead_wait = self._ahead_wait, None
         with torch.inference_mode():
             start = time.perf_counter()
-            detections = detections_from_raw(outputs[0], self.detector, image.shape[:2],
+            detections = detections_from_raw(outputs[0], self.detector, tuple(source_size),
                                              self.conf_threshold, self.nms_threshold,
                                              self.max_detections)
             is_ped = detections.labels == self.pedestrian_class

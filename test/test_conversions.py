@@ -6,9 +6,10 @@ import cv2
 import numpy as np
 from pedmtl_ros.errors import MessageError
 from pedmtl_ros.ros import conversions
-from pedmtl_ros.ros.conversions import (cloud_to_table, compressed_to_rgb, image_to_rgb,
-                                        make_header, rgb_to_image, seconds_to_stamp,
-                                        stamp_to_seconds, table_to_cdr, table_to_cloud)
+from pedmtl_ros.ros.conversions import (cloud_to_table, compressed_to_rgb, decode_compressed,
+                                        image_to_rgb, make_header, rgb_to_image,
+                                        seconds_to_stamp, stamp_to_seconds, table_to_cdr,
+                                        table_to_cloud)
 from pedmtl_ros.schema import INTENT_DTYPE, intent_table
 import pytest
 from rclpy.serialization import deserialize_message
@@ -91,6 +92,33 @@ def test_compressed_to_rgb_decodes_png_and_jpeg(ext, rgb_flag, monkeypatch):
     out = compressed_to_rgb(CompressedImage(format=ext[1:], data=data.tobytes()))
     assert out.shape == (16, 24, 3)
     assert abs(int(out[8, 4, 0]) - 255) < 8 and int(out[8, 20, 0]) < 8
+
+
+@pytest.mark.parametrize('rgb_flag', [True, False])
+def test_decode_compressed_reduces_a_large_jpeg_as_far_as_it_covers_min_size(rgb_flag,
+                                                                             monkeypatch):
+    if not rgb_flag:
+        monkeypatch.setattr(conversions, 'IMREAD_RGB', None)
+    elif conversions.IMREAD_RGB is None:
+        pytest.skip('this OpenCV has no IMREAD_COLOR_RGB')
+    # a smooth picture 8x the smallest size asked below
+    y, x = np.mgrid[0:64, 0:96]
+    rgb = np.stack([x * 255 // 95, y * 255 // 63, (x + y) * 255 // 158], -1).astype(np.uint8)
+    jpeg = CompressedImage(format='jpeg', data=cv2.imencode('.jpg', rgb[..., ::-1])[1].tobytes())
+    png = CompressedImage(format='png', data=cv2.imencode('.png', rgb[..., ::-1])[1].tobytes())
+    whole, size = decode_compressed(jpeg)
+    assert whole.shape == (64, 96, 3) and size == (64, 96)
+    # the largest of 1/2, 1/4, 1/8 that keeps both sides at least min_size
+    for min_size, shape in [((8, 12), (8, 12)), ((9, 12), (16, 24)), ((16, 13), (16, 24)),
+                            ((32, 48), (32, 48)), ((33, 48), (64, 96)), ((64, 96), (64, 96))]:
+        out, size = decode_compressed(jpeg, min_size=min_size)
+        assert out.shape[:2] == shape and size == (64, 96), min_size
+        # each pixel the mean of its block, as an area resize of the whole decode gives
+        area = cv2.resize(whole, shape[::-1], interpolation=cv2.INTER_AREA).astype(int)
+        assert np.abs(out.astype(int) - area).mean() < 3, min_size
+    assert decode_compressed(png, min_size=(8, 12))[0].shape == (64, 96, 3)  # PNG: whole
+    np.testing.assert_array_equal(decode_compressed(png)[0], rgb)
+    assert compressed_to_rgb(jpeg).shape == (64, 96, 3)
 
 
 def test_compressed_to_rgb_rejects_corrupt_and_huge():

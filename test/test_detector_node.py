@@ -374,6 +374,47 @@ def test_detector_node_with_real_player_loop(run, tmp_path):
     assert 'window reset: stamp went back' in log.read_text()
 
 
+def test_detector_node_decodes_a_large_jpeg_reduced_with_boxes_in_its_pixels(tmp_path,
+                                                                            checkpoint):
+    import cv2
+    from pedmtl_ros.checkpoint import load_checkpoint
+    from pedmtl_ros.engine import StreamingEngine
+    from pedmtl_ros.ros.conversions import decode_compressed
+    from sensor_msgs.msg import CompressedImage
+    # 4x the tiny network's 64x96 input: decoded at a quarter, boxes in the 256x384 frame
+    y, x = np.mgrid[0:256, 0:384]
+    frame = np.stack([x % 97 * 2, y % 61 * 4, (x + y) % 255], -1).astype(np.uint8)
+    data = cv2.imencode('.jpg', frame[..., ::-1])[1].tobytes()
+
+    def jpeg(stamp):
+        return CompressedImage(header=make_header(stamp, 'camera'), format='jpeg', data=data)
+
+    _domain[0] += 1
+    log = tmp_path / 'node.log'
+    params = {'checkpoint': checkpoint, 'reliability': 'reliable', 'conf_threshold': 0.0,
+              'transport': 'compressed'}
+    process = start_node(_domain[0], params, log)
+    harness = Harness(_domain[0], '/camera/image_raw/compressed', CompressedImage)
+    try:
+        assert harness.wait_connected(process), log.read_text()
+        assert harness.prime(jpeg), log.read_text()
+        harness.image_pub.publish(jpeg(5.0))
+        assert harness.wait_for(lambda: harness.clouds, 30), log.read_text()
+        table = cloud_to_table(harness.clouds[-1])
+    finally:
+        assert stop(process) == 0, log.read_text()
+        harness.close()
+    rgb, size = decode_compressed(jpeg(5.0), min_size=(64, 96))
+    assert rgb.shape[:2] == (64, 96) and size == (256, 384)
+    with StreamingEngine(load_checkpoint(checkpoint)['model'], conf_threshold=0.0,
+                         optimize=True) as engine:
+        want = sorted(p.box for p in engine.process(rgb, size).pedestrians)
+    got = sorted(zip(*(table[k].tolist() for k in ('u_min', 'v_min', 'u_max', 'v_max'))))
+    assert want and len(got) == len(want)
+    np.testing.assert_allclose(got, want, atol=1e-2)
+    assert max(box[2] for box in got) > 96  # in the frame's pixels, not the decoded image's
+
+
 def test_readme_parameter_table_matches_declared():
     import re
     from ros_harness import REPO

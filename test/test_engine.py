@@ -247,6 +247,23 @@ def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model,
         StreamingEngine(tiny_model, lookahead=True)
 
 
+def test_engine_source_size_gives_boxes_in_the_source_pixels(tiny_model):
+    frame = _frames(1)[0]
+    kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000}
+    with StreamingEngine(tiny_model, **kwargs) as engine:
+        own = engine.process(frame)
+        engine.reset()
+        # decoded at a quarter of a 480x800 frame: the same network input, boxes 4x
+        big = engine.process(frame, (480, 800))
+        assert own.detections.boxes.shape[0] > 0
+        torch.testing.assert_close(big.detections.boxes, 4 * own.detections.boxes)
+        assert [p.box for p in big.pedestrians] == [
+            pytest.approx(tuple(4 * v for v in p.box)) for p in own.pedestrians]
+        for bad in ((480,), (0, 800)):
+            with pytest.raises(ValueError, match='source_size'):
+                engine.process(frame, bad)
+
+
 def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch):
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'optimize': True, 'lookahead': True}
     frames = _frames(6)

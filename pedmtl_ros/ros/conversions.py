@@ -31,6 +31,12 @@ ENCODINGS = {
 # the flag is OpenCV >= 4.10 (Ubuntu 24.04's python3-opencv is 4.6: BGR, then converted)
 IMREAD_RGB = getattr(cv2, 'IMREAD_COLOR_RGB', None)
 
+# libjpeg's DCT scaling, by factor: OpenCV's reduction bits (its REDUCED_GRAYSCALE flags,
+# which are the reduction alone) to combine with IMREAD_RGB, and the BGR flags without it
+REDUCED = ((8, cv2.IMREAD_REDUCED_GRAYSCALE_8, cv2.IMREAD_REDUCED_COLOR_8),
+           (4, cv2.IMREAD_REDUCED_GRAYSCALE_4, cv2.IMREAD_REDUCED_COLOR_4),
+           (2, cv2.IMREAD_REDUCED_GRAYSCALE_2, cv2.IMREAD_REDUCED_COLOR_2))
+
 INTENT_FIELDS = tuple(PointField(name=name, offset=offset, datatype=datatype, count=count)
                       for name, offset, datatype, count in schema.INTENT_FIELDS)
 
@@ -131,17 +137,43 @@ def compressed_to_rgb(msg, max_side=8192):
     :returns: ``[H, W, 3]`` uint8 RGB
     :raises MessageError: for an unknown or corrupt payload, or an oversized image
     """
+    return decode_compressed(msg, max_side)[0]
+
+
+def decode_compressed(msg, max_side=8192, min_size=None):
+    """
+    Decode a ``sensor_msgs/CompressedImage`` to RGB, reduced where it stays large enough.
+
+    A JPEG at least 2, 4 or 8 times ``min_size`` in both sides is decoded at that fraction
+    of its size by libjpeg's DCT scaling, the largest such: the entropy decoding is the same,
+    the rest of the work shrinks (a 1920x1080 frame about 40% faster at half size). Each
+    output pixel then averages a block of the source, as an area resize does. PNG is always
+    decoded whole.
+
+    :param msg: the compressed image message
+    :param max_side: the largest width or height accepted, checked before decoding
+    :param min_size: ``(height, width)`` the image is needed at, at least (``None``: whole)
+    :returns: ``(rgb, size)``: ``[h, w, 3]`` uint8 RGB, and the encoded image's
+        ``(height, width)``, whose pixels boxes are given in
+    :raises MessageError: for an unknown or corrupt payload, or an oversized image
+    """
     data = bytes(msg.data)
     size = _encoded_size(data)
     if size is None:
         raise MessageError(f'payload of {len(data)} bytes (format {msg.format!r}) is neither '
                            'PNG nor JPEG')
     _check_size(size[0], size[1], max_side)
-    rgb = IMREAD_RGB is not None
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), IMREAD_RGB if rgb else cv2.IMREAD_COLOR)
+    flags = (IMREAD_RGB, cv2.IMREAD_COLOR)
+    if min_size is not None and data[:2] == b'\xff\xd8':
+        flags = next(((reduction | IMREAD_RGB if IMREAD_RGB is not None else None, bgr)
+                      for factor, reduction, bgr in REDUCED
+                      if size[0] >= factor * min_size[0] and size[1] >= factor * min_size[1]),
+                     flags)
+    rgb = flags[0] is not None
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags[0] if rgb else flags[1])
     if image is None:
         raise MessageError(f'corrupt {msg.format or "compressed"} payload ({len(data)} bytes)')
-    return image if rgb else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return (image if rgb else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)), size
 
 
 def rgb_to_image(rgb, header):

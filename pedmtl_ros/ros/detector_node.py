@@ -97,6 +97,9 @@ PARAMETERS = {
                         '(the same arithmetic; the work moves into the idle time between '
                         'frames); a frame that comes while they have long to run runs its trunk '
                         'beside them', None),
+    'reduced_decode': (True, 'decode a compressed JPEG at 1/2, 1/4 or 1/8 of its size where '
+                             'that still covers the network input (faster for large images; '
+                             'boxes stay in its own pixels)', None),
     'max_image_side': (8192, 'largest accepted image width or height', (1, 65536)),
     'warn_throttle_s': (5.0, 'seconds between repeated warnings of one kind', (0.0, 3600.0)),
     'stale_after_s': (1.0, 'seconds without input before diagnostics report stale input',
@@ -401,9 +404,14 @@ class DetectorNode(Node):
         taken = time.perf_counter()
         try:
             if isinstance(msg, CompressedImage):
-                rgb = conversions.compressed_to_rgb(msg, self.params['max_image_side'])
+                # a large JPEG decoded at a fraction of its size that still covers the input
+                needed = self.engine.detector.input_size if self.params['reduced_decode'] \
+                    else None
+                rgb, size = conversions.decode_compressed(msg, self.params['max_image_side'],
+                                                          needed)
             else:
                 rgb = conversions.image_to_rgb(msg, self.params['max_image_side'])
+                size = rgb.shape[:2]
         except MessageError as exc:
             self.stats['bad'] += 1
             self.warn('input', f'bad image skipped: {exc}')
@@ -411,7 +419,7 @@ class DetectorNode(Node):
         if isinstance(msg, Image):
             self.report_large_image('input', len(msg.data), self.input_topic)
         stamp = conversions.stamp_to_seconds(msg.header.stamp)
-        decision, reason = self.sampler.decide(stamp, rgb.shape[:2])
+        decision, reason = self.sampler.decide(stamp, size)
         if decision == SKIP:
             self.input.skipped += 1
             return
@@ -423,9 +431,9 @@ class DetectorNode(Node):
                 self.get_logger().info(f'window reset: {reason}; intention unknown for the '
                                        f'next {self.engine.ring.capacity} frames')
         start = time.perf_counter()
-        result = self.engine.process(rgb)
+        result = self.engine.process(rgb, size)
         engine_end = time.perf_counter()
-        table = self.build_table(result, rgb.shape[:2])
+        table = self.build_table(result, size)
         self.intent_pub.publish(conversions.table_to_cdr(table, msg.header))
         published = time.perf_counter()
         self.stats['processing_ms'] = (published - start) * 1e3
@@ -438,6 +446,8 @@ class DetectorNode(Node):
             self.timings.append((self.stats['latency_ms'],) + parts)
         self.stats['processed'] += 1
         if self.image_pub.get_subscription_count():
+            if rgb.shape[:2] != tuple(size):  # decoded reduced: drawn at the camera's size
+                rgb = cv2.resize(rgb, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
             image = conversions.rgb_to_image(annotate(rgb, table), msg.header)
             self.report_large_image('annotated', len(image.data))
             self.image_pub.publish(image)
