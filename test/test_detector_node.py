@@ -374,8 +374,8 @@ def test_detector_node_with_real_player_loop(run, tmp_path):
     assert 'window reset: stamp went back' in log.read_text()
 
 
-def test_detector_node_decodes_a_large_jpeg_reduced_with_boxes_in_its_pixels(tmp_path,
-                                                                            checkpoint):
+def test_detector_node_decodes_a_large_jpeg_reduced_with_boxes_in_its_pixels(
+        tmp_path, checkpoint):
     import cv2
     from pedmtl_ros.checkpoint import load_checkpoint
     from pedmtl_ros.engine import StreamingEngine
