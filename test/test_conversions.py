@@ -121,6 +121,22 @@ def test_decode_compressed_reduces_a_large_jpeg_as_far_as_it_covers_min_size(rgb
     assert compressed_to_rgb(jpeg).shape == (64, 96, 3)
 
 
+def test_decode_compressed_gives_an_exif_turned_jpeg_its_turned_size():
+    import struct
+    rgb = np.zeros((64, 96, 3), np.uint8)
+    rgb[:, :48] = 255
+    jpeg = cv2.imencode('.jpg', rgb)[1].tobytes()
+    # an APP1 segment whose one EXIF tag says: rotate 90 degrees to show it upright
+    tiff = b'MM\x00\x2a\x00\x00\x00\x08' + struct.pack('>HHHIHHI', 1, 0x0112, 3, 1, 6, 0, 0)
+    app1 = b'Exif\x00\x00' + tiff
+    data = jpeg[:2] + b'\xff\xe1' + struct.pack('>H', len(app1) + 2) + app1 + jpeg[2:]
+    msg = CompressedImage(format='jpeg', data=data)
+    whole, size = decode_compressed(msg)
+    assert whole.shape[:2] == size == (96, 64)  # as OpenCV turns it, so its boxes
+    quarter, size = decode_compressed(msg, min_size=(16, 24))
+    assert quarter.shape[:2] == (24, 16) and size == (96, 64)
+
+
 def test_compressed_to_rgb_rejects_corrupt_and_huge():
     ok, data = cv2.imencode('.jpg', _rgb(32, 32))
     with pytest.raises(MessageError, match='neither PNG nor JPEG'):

@@ -163,17 +163,20 @@ def decode_compressed(msg, max_side=8192, min_size=None):
         raise MessageError(f'payload of {len(data)} bytes (format {msg.format!r}) is neither '
                            'PNG nor JPEG')
     _check_size(size[0], size[1], max_side)
-    flags = (IMREAD_RGB, cv2.IMREAD_COLOR)
+    factor, rgb_flag, bgr_flag = 1, IMREAD_RGB, cv2.IMREAD_COLOR
     if min_size is not None and data[:2] == b'\xff\xd8':
-        flags = next(((reduction | IMREAD_RGB if IMREAD_RGB is not None else None, bgr)
-                      for factor, reduction, bgr in REDUCED
-                      if size[0] >= factor * min_size[0] and size[1] >= factor * min_size[1]),
-                     flags)
-    rgb = flags[0] is not None
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags[0] if rgb else flags[1])
+        for scale, reduction, reduced_bgr in REDUCED:
+            if size[0] >= scale * min_size[0] and size[1] >= scale * min_size[1]:
+                factor, bgr_flag = scale, reduced_bgr
+                rgb_flag = None if IMREAD_RGB is None else reduction | IMREAD_RGB
+                break
+    flags = rgb_flag if rgb_flag is not None else bgr_flag
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if image is None:
         raise MessageError(f'corrupt {msg.format or "compressed"} payload ({len(data)} bytes)')
-    return (image if rgb else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)), size
+    if image.shape[:2] != (-(-size[0] // factor), -(-size[1] // factor)):
+        size = size[::-1]  # turned upright by its EXIF orientation: so are the boxes
+    return (image if rgb_flag is not None else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)), size
 
 
 def rgb_to_image(rgb, header):
