@@ -200,6 +200,40 @@ def test_detector_node_parameters_visible(run, checkpoint):
     assert 'compressed' in transport.additional_constraints
 
 
+def test_detector_node_takes_runtime_knobs_and_refuses_the_rest(run, checkpoint):
+    from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    def set_one(name, value):
+        kind = (ParameterType.PARAMETER_DOUBLE if isinstance(value, float) else
+                ParameterType.PARAMETER_STRING)
+        field = 'double_value' if isinstance(value, float) else 'string_value'
+        request = SetParameters.Request(parameters=[ParameterMsg(
+            name=name, value=ParameterValue(type=kind, **{field: value}))])
+        return _call(harness, SetParameters, '/detector_node/set_parameters',
+                     request).results[0]
+
+    _, harness, log = run()
+    _send(harness, [600.0, 600.1])
+    assert harness.wait_for(lambda: len(harness.clouds) >= 2, 20), log.read_text()
+    assert all(len(cloud_to_table(c)) for c in harness.clouds)  # pedestrians at 0.1
+    # a knob: from the next frame on, no detection clears a score of 1
+    assert set_one('conf_threshold', 1.0).successful
+    harness.clouds.clear()
+    _send(harness, [601.0, 601.1, 601.2])
+    assert harness.wait_for(lambda: len(harness.clouds) >= 3, 20), log.read_text()
+    assert all(c.width == 0 for c in harness.clouds)
+    assert 'conf_threshold set to 1.0' in log.read_text()
+    # out of its range, and a startup parameter: refused, with the reason
+    assert not set_one('conf_threshold', 1.5).successful
+    refused = set_one('checkpoint', '/elsewhere.safetensors')
+    assert not refused.successful and 'read-only' in refused.reason
+    values = _call(harness, GetParameters, '/detector_node/get_parameters',
+                   GetParameters.Request(names=['checkpoint', 'conf_threshold']))
+    assert values.values[0].string_value == str(checkpoint)
+    assert values.values[1].double_value == 1.0
+
+
 def test_detector_node_use_sim_time(run):
     from diagnostic_msgs.msg import DiagnosticArray
     from rosgraph_msgs.msg import Clock

@@ -106,9 +106,18 @@ PARAMETERS = {
                       (0.01, 3600.0)),
 }
 
+# the runtime knobs: `ros2 param set` changes them in a running node, from its next frame. The
+# others shape the model, the engine and the subscriptions, are read once at startup, and are
+# read-only after it (a set is refused, naming the parameter)
+RUNTIME_PARAMETERS = frozenset({
+    'conf_threshold', 'nms_threshold', 'intent_threshold', 'camera_height', 'camera_pitch',
+    'fx', 'fy', 'cx', 'cy', 'reduced_decode', 'max_image_side', 'warn_throttle_s',
+    'stale_after_s'})
+
 
 def _descriptor(name, default, description, limits):
-    descriptor = ParameterDescriptor(name=name, description=description)
+    descriptor = ParameterDescriptor(name=name, description=description,
+                                     read_only=name not in RUNTIME_PARAMETERS)
     if isinstance(limits, tuple) and isinstance(limits[0], str):
         descriptor.additional_constraints = 'one of: ' + ', '.join(limits)
     elif isinstance(default, bool):
@@ -222,6 +231,7 @@ class DetectorNode(Node):
                                       p['nms_threshold'], p['intent_threshold'],
                                       optimize=p['optimize'],
                                       lookahead=p['optimize'] and p['lookahead'])
+        self.add_post_set_parameters_callback(self.on_parameters_set)
         # the worker warms the engine up first, from its own thread (see _work), and the
         # image subscription comes after: no image is taken, or dropped, while it does
         self._running = True
@@ -289,6 +299,20 @@ class DetectorNode(Node):
         self._qos_reported = True
         self.get_logger().error(incompatible_qos_message(
             self.input_topic, event.last_policy_kind, self.params['reliability']))
+
+    def on_parameters_set(self, parameters):
+        """
+        Take runtime knobs set on the running node (their ranges are checked before).
+
+        :param parameters: the ``rclpy.Parameter`` list just set
+        """
+        for parameter in parameters:
+            if parameter.name not in RUNTIME_PARAMETERS:
+                continue  # read-only: a set was refused before it came here
+            self.params[parameter.name] = parameter.value
+            if parameter.name in ('conf_threshold', 'nms_threshold', 'intent_threshold'):
+                setattr(self.engine, parameter.name, parameter.value)  # read every frame
+            self.get_logger().info(f'{parameter.name} set to {parameter.value!r}')
 
     def on_camera_info(self, msg):
         """
