@@ -43,11 +43,19 @@ bench: install
 	$(INSTALLED)/pedmtl bench --config paper --repeats 5 --warmup 1 --plot out/bench_paper.png --json > out/bench_paper.json
 	$(PY) -c "import json, sys; sys.path.insert(0, '.'); from pedmtl_ros.bench import format_stages, format_table; [print(n, format_table(r), format_stages(r), sep='\n\n') for n in ('edge', 'paper') for r in [json.load(open(f'out/bench_{n}.json'))]]"
 
-# the node on the replayed demo bag at 10 and 30 Hz: latency, node overhead, drops (issue #6)
-# (a measurement: the second run goes on when the first misses a soak bar)
+# the node on the replayed demo bag at 10 and 30 Hz: latency, node overhead, drops (issue #6),
+# as recorded (JPEG, the compressed transport) and decoded first (raw bgr8, the node's default
+# transport; 675 KiB frames, so both ends take the shipped Fast DDS profile)
+# (a measurement: the later runs go on when one misses a soak bar)
 node-latency: install
 	-$(INSTALLED)/pedmtl soak bags/pedmtl_demo --seconds 60 --rate 10 --out out/node-10hz
-	$(INSTALLED)/pedmtl soak bags/pedmtl_demo --seconds 60 --rate 30 --out out/node-30hz
+	-$(INSTALLED)/pedmtl soak bags/pedmtl_demo --seconds 60 --rate 30 --out out/node-30hz
+	-FASTRTPS_DEFAULT_PROFILES_FILE=$(CURDIR)/config/fastdds_large_images.xml \
+		$(INSTALLED)/pedmtl soak bags/pedmtl_demo --raw --seconds 60 --rate 10 \
+		--out out/node-raw-10hz
+	FASTRTPS_DEFAULT_PROFILES_FILE=$(CURDIR)/config/fastdds_large_images.xml \
+		$(INSTALLED)/pedmtl soak bags/pedmtl_demo --raw --seconds 60 --rate 30 \
+		--out out/node-raw-30hz
 
 # 10 minutes at 30 Hz (RELIABILITY.md); CI runs the 60 s version
 soak: install

@@ -350,7 +350,7 @@ def cmd_soak(args):
     summary = run_soak(args.bag, args.out, args.seconds, args.rate, args.warmup,
                        args.checkpoint, annotated=args.annotated,
                        node_params=parse_node_params(args.param),
-                       size=_size(args.size) if args.size else None)
+                       size=_size(args.size) if args.size else None, raw=args.raw)
     print(format_summary(summary, 'soak summary'))
     print(f'wrote {Path(args.out) / "soak.json"} and {Path(args.out) / "soak.png"}')
     return 0 if summary['passed'] else 1
@@ -577,6 +577,8 @@ def build_parser():
                       help='a detector_node parameter, e.g. lookahead:=false (repeatable)')
     soak.add_argument('--size', metavar='WxH',
                       help="rescale the bag's images to this size first, e.g. 1920x1080")
+    soak.add_argument('--raw', action='store_true',
+                      help='send compressed images decoded, as raw bgr8 (the raw transport)')
     soak.set_defaults(func=cmd_soak)
 
     bench = verbs.add_parser('bench', help='latency of single shot against sequential')

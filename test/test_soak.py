@@ -13,7 +13,8 @@ from pedmtl_ros.data.bags import write_frames_bag
 from pedmtl_ros.model.multitask import MultitaskNet
 from pedmtl_ros.ros.demo import node_environment
 from pedmtl_ros.ros.soak import (cpu_steal_s, latency_drift, parse_node_params, per_second,
-                                 plot_soak, resize_images, rss_growth, rss_mb, summarize)
+                                 plot_soak, raw_images, resize_images, rss_growth, rss_mb,
+                                 summarize)
 import pytest
 from ros_harness import INSTALL, ros_env
 import torch
@@ -180,6 +181,7 @@ def test_run_soak_streams_through_the_node(tmp_path):
     assert 'remap rule' not in done.stderr  # nor did rcl read it off the soak's command line
     assert summary['images_sent'] == pytest.approx(180, abs=3)
     # what was sent: the bag's own size, 640x360 bgr8
+    assert summary['transport'] == 'raw'
     assert (summary['image_width'], summary['image_height']) == (640, 360)
     assert summary['image_kib_mean'] == pytest.approx(640 * 360 * 3 / 1024)
     assert summary['clouds_received'] > 30  # sampled at 10 fps for 6 s
@@ -238,3 +240,19 @@ def test_resize_images_rescales_compressed_and_raw_keeping_headers():
     for size in ((0, 120), (160, 9000), (160,)):
         with pytest.raises(ValueError, match='width, height'):
             resize_images([raw], size)
+
+
+def test_raw_images_decodes_compressed_and_passes_raw_ones():
+    from pedmtl_ros.ros.conversions import image_to_rgb, rgb_to_image
+    from sensor_msgs.msg import CompressedImage
+    from std_msgs.msg import Header
+    rgb = np.zeros((12, 20, 3), np.uint8)
+    rgb[:, :10] = (200, 30, 60)
+    header = Header(frame_id='camera')
+    png = CompressedImage(header=header, format='png',
+                          data=cv2.imencode('.png', rgb[..., ::-1])[1].tobytes())
+    raw = rgb_to_image(rgb, header)
+    out = raw_images([png, raw])
+    assert out[1] is raw
+    assert out[0].encoding == 'bgr8' and out[0].header == header
+    np.testing.assert_array_equal(image_to_rgb(out[0]), rgb)

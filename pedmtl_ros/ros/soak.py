@@ -199,6 +199,18 @@ def resize_images(images, size):
     return out
 
 
+def raw_images(images):
+    """
+    Decode compressed images into raw ones, as a camera driver without compression sends them.
+
+    :param images: ``sensor_msgs/CompressedImage`` messages (others pass unchanged)
+    :returns: ``sensor_msgs/Image`` messages in ``bgr8``, with the same headers, in order
+    :raises MessageError: for an image the node could not decode either
+    """
+    return [conversions.rgb_to_image(conversions.compressed_to_rgb(msg), msg.header)
+            if isinstance(msg, CompressedImage) else msg for msg in images]
+
+
 def parse_node_params(items):
     """
     Read ``NAME:=VALUE`` node parameters, as ``ros2 run ... -p`` takes them.
@@ -217,7 +229,8 @@ def parse_node_params(items):
 
 
 def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoint=None,
-             startup_s=90.0, log=print, annotated=False, node_params=None, size=None):
+             startup_s=90.0, log=print, annotated=False, node_params=None, size=None,
+             raw=False):
     """
     Run the soak and write ``soak.json`` and ``soak.png``.
 
@@ -235,6 +248,9 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
         recorded in the summary as ``node_params``
     :param size: ``(width, height)`` to rescale the bag's images to first
         (:func:`resize_images`; ``None``: as recorded)
+    :param raw: send compressed images decoded, as ``sensor_msgs/Image`` on the raw topic
+        (:func:`raw_images`); the node takes the raw transport. Frames over 512 KiB need the
+        shipped Fast DDS profile in this process's environment, for both ends
     :returns: the summary dict (also in ``soak.json``); ``passed`` says whether all bars held
     :raises InputError: when the bag has no images or the node does not start
     """
@@ -244,6 +260,9 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     topic, kind, images = _image_messages(bag)
     if size is not None:
         images = resize_images(images, size)
+    if raw and kind is CompressedImage:
+        images, kind = raw_images(images), Image
+        topic = topic[:-len('/compressed')] if topic.endswith('/compressed') else topic
     params = {'transport': 'compressed' if kind is CompressedImage else 'raw'}
     if checkpoint:
         params['checkpoint'] = checkpoint
@@ -334,7 +353,8 @@ def run_soak(bag, out_dir, seconds=600.0, rate_hz=30.0, warmup_s=None, checkpoin
     first = images[0]
     shape = conversions.compressed_to_rgb(first).shape if kind is CompressedImage else (
         first.height, first.width)
-    summary.update(image_width=int(shape[1]), image_height=int(shape[0]),
+    summary.update(transport=params['transport'], image_width=int(shape[1]),
+                   image_height=int(shape[0]),
                    image_kib_mean=float(np.mean([len(m.data) for m in images])) / 1024.0)
     summary.update(node_alive_at_end=alive, node_exit_code=process.returncode,
                    node_params=dict(node_params or {}),
