@@ -7,12 +7,12 @@ import numpy as np
 from pedmtl_ros.errors import MessageError
 from pedmtl_ros.ros import conversions
 from pedmtl_ros.ros.conversions import (cloud_to_table, compressed_to_rgb, decode_compressed,
-                                        header_message, image_from_cdr, image_to_rgb,
-                                        make_header, rgb_to_image, seconds_to_stamp,
-                                        stamp_to_seconds, table_to_cdr, table_to_cloud)
+                                        image_to_rgb, make_header, rgb_to_image,
+                                        seconds_to_stamp, stamp_to_seconds, table_to_cdr,
+                                        table_to_cloud)
 from pedmtl_ros.schema import INTENT_DTYPE, intent_table
 import pytest
-from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 
 
@@ -135,42 +135,6 @@ def test_decode_compressed_gives_an_exif_turned_jpeg_its_turned_size():
     assert whole.shape[:2] == size == (96, 64)  # as OpenCV turns it, so its boxes
     quarter, size = decode_compressed(msg, min_size=(16, 24))
     assert quarter.shape[:2] == (24, 16) and size == (96, 64)
-
-
-@pytest.mark.parametrize('frame_id', ['', 'c', 'cam', 'camera', 'camera_optical_frame'])
-@pytest.mark.parametrize('encoding', ['bgr8', 'rgba8', 'mono8'])
-def test_image_from_cdr_reads_what_rclpy_deserialises(frame_id, encoding):
-    channels = {'bgr8': 3, 'rgba8': 4, 'mono8': 1}[encoding]
-    pixels = np.random.default_rng(len(frame_id)).integers(0, 256, (5, 7, channels),
-                                                           dtype=np.uint8)
-    step = 7 * channels + 3  # padded rows
-    data = np.zeros((5, step), np.uint8)
-    data[:, :7 * channels] = pixels.reshape(5, -1)
-    msg = Image(header=make_header(12.5, frame_id), height=5, width=7, encoding=encoding,
-                is_bigendian=0, step=step, data=data.tobytes())
-    cdr = serialize_message(msg)
-    raw = image_from_cdr(cdr)
-    want = deserialize_message(cdr, Image)
-    assert (raw.height, raw.width, raw.encoding, raw.is_bigendian, raw.step) == \
-        (want.height, want.width, want.encoding, want.is_bigendian, want.step)
-    assert bytes(raw.data) == bytes(want.data)
-    assert header_message(raw.header) == want.header
-    assert stamp_to_seconds(raw.header.stamp) == 12.5
-    np.testing.assert_array_equal(image_to_rgb(raw), image_to_rgb(want))
-    table = intent_table(2)
-    assert table_to_cdr(table, raw.header) == table_to_cdr(table, want.header)
-
-
-def test_image_from_cdr_rejects_cut_bytes_and_hands_other_encodings_to_rclpy():
-    cdr = serialize_message(rgb_to_image(_rgb(4, 6), make_header(1.0, 'camera')))
-    for cut in (10, 30, len(cdr) - 5):
-        with pytest.raises(MessageError, match='cut short|holds') as info:
-            image_from_cdr(cdr[:cut])
-        assert '\n' not in str(info.value)
-    with pytest.raises(MessageError, match='undecodable sensor_msgs/Image'):
-        image_from_cdr(b'\x00\x00\x00\x00' + b'\xff' * 12)  # big endian, and nonsense
-    header = make_header(2.0, 'camera')
-    assert header_message(header) is header
 
 
 def test_compressed_to_rgb_rejects_corrupt_and_huge():

@@ -5,7 +5,6 @@ Pure conversions between ROS messages and numpy arrays (no cv_bridge).
 pedestrian, with the fields of :data:`pedmtl_ros.schema.INTENT_DTYPE`.
 """
 
-from collections import namedtuple
 import functools
 import struct
 
@@ -15,7 +14,7 @@ import numpy as np
 from pedmtl_ros import schema
 from pedmtl_ros.errors import MessageError
 from pedmtl_ros.schema import INTENT_DTYPE
-from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
@@ -40,66 +39,6 @@ REDUCED = ((8, cv2.IMREAD_REDUCED_GRAYSCALE_8, cv2.IMREAD_REDUCED_COLOR_8),
 
 INTENT_FIELDS = tuple(PointField(name=name, offset=offset, datatype=datatype, count=count)
                       for name, offset, datatype, count in schema.INTENT_FIELDS)
-
-
-# a sensor_msgs/Image read in place from its CDR bytes: the fields image_to_rgb, the sampler
-# and table_to_cdr read, with ``data`` a memoryview of the bytes (no copy, no conversion)
-StampView = namedtuple('StampView', 'sec nanosec')
-HeaderView = namedtuple('HeaderView', 'stamp frame_id')
-RawImage = namedtuple('RawImage', 'header height width encoding is_bigendian step data')
-
-
-def image_from_cdr(data):
-    """
-    Read a serialised ``sensor_msgs/Image`` without converting it to a Python message.
-
-    rclpy's conversion of a message copies its pixels and builds its fields as objects: for
-    a 640x360 frame about 0.6 ms right after an idle wait, against about 0.1 ms here. Little
-    endian CDR is read in place; any other encapsulation is deserialised by rclpy.
-
-    :param data: the CDR bytes, as a raw subscription takes them
-    :returns: a :data:`RawImage` (or, for another encapsulation, a ``sensor_msgs/Image``)
-    :raises MessageError: when the bytes are cut short or their sizes disagree
-    """
-    if bytes(data[:2]) != b'\x00\x01':  # not CDR_LE: rclpy reads it
-        try:
-            return deserialize_message(bytes(data), Image)
-        except Exception as exc:
-            raise MessageError(f'undecodable sensor_msgs/Image ({len(data)} bytes): '
-                               f'{exc}') from None
-    view = memoryview(data)[4:]  # CDR aligns from after the 4-byte encapsulation header
-    try:
-        sec, nanosec, length = struct.unpack_from('<iII', view, 0)
-        frame_id = bytes(view[12:11 + length]).decode()
-        at = (12 + length + 3) & ~3
-        height, width, length = struct.unpack_from('<III', view, at)
-        encoding = bytes(view[at + 12:at + 11 + length]).decode()
-        at += 12 + length
-        bigendian = view[at]
-        at = (at + 4) & ~3
-        step, count = struct.unpack_from('<II', view, at)
-    except (struct.error, IndexError, UnicodeDecodeError) as exc:
-        raise MessageError(f'sensor_msgs/Image CDR of {len(data)} bytes is cut short: '
-                           f'{exc}') from None
-    pixels = view[at + 8:at + 8 + count]
-    if len(pixels) != count:
-        raise MessageError(f'sensor_msgs/Image CDR holds {len(pixels)} of its {count} data '
-                           'bytes')
-    return RawImage(HeaderView(StampView(sec, nanosec), frame_id), height, width, encoding,
-                    bigendian, step, pixels)
-
-
-def header_message(header):
-    """
-    Give a ``std_msgs/Header`` for a header read in place (:data:`HeaderView`).
-
-    :param header: a :data:`HeaderView` or a ``std_msgs/Header``
-    :returns: a ``std_msgs/Header`` (the same one when given one)
-    """
-    if isinstance(header, Header):
-        return header
-    return Header(stamp=Time(sec=header.stamp.sec, nanosec=header.stamp.nanosec),
-                  frame_id=header.frame_id)
 
 
 def stamp_to_seconds(stamp):
@@ -292,7 +231,7 @@ def table_to_cdr(table, header):
     The constant parts come from the middleware's own serialisation of an empty cloud.
 
     :param table: a structured array of :data:`INTENT_DTYPE`
-    :param header: the source image's ``std_msgs/Header``, or its :data:`HeaderView`
+    :param header: the ``std_msgs/Header`` (the source image's)
     :returns: the serialised ``sensor_msgs/PointCloud2``, for ``Publisher.publish``
     :raises ValueError: when the table has another dtype
     """
@@ -300,7 +239,7 @@ def table_to_cdr(table, header):
         raise ValueError(f'table dtype {table.dtype} is not INTENT_DTYPE')
     layout = _cloud_layout(header.frame_id)
     if layout is None:
-        return serialize_message(table_to_cloud(table, header_message(header)))
+        return serialize_message(table_to_cloud(table, header))
     encapsulation, frame, fields = layout
     data = table.tobytes()
     return b''.join((encapsulation, struct.pack('<iI', header.stamp.sec, header.stamp.nanosec),

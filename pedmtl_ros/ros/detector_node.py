@@ -263,12 +263,9 @@ class DetectorNode(Node):
         # executor round trip and no hand-off between threads. Its QoS events share the
         # subscription's middleware listener, so they go in the worker's wait set too: an
         # entity waited on by two wait sets at once misses its wake-ups under Fast DDS.
-        # raw images are taken as their CDR bytes and read in place (image_from_cdr), which
-        # spares rclpy's copy and conversion of every frame's pixels
         self.image_sub = self.create_subscription(kind, topic, _taken_by_worker, input_qos,
                                                   event_callbacks=events,
-                                                  callback_group=WorkerOnly(),
-                                                  raw=kind is Image)
+                                                  callback_group=WorkerOnly())
         self.input_topic = topic
         if p['camera_info_topic']:
             self.create_subscription(CameraInfo, p['camera_info_topic'], self.on_camera_info,
@@ -398,19 +395,10 @@ class DetectorNode(Node):
         clock = self.get_clock()
 
         def take():
-            while True:
-                taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                if taken is None:
-                    return None
-                msg = taken[0]
-                if sub.raw:
-                    try:
-                        msg = conversions.image_from_cdr(msg)
-                    except MessageError as exc:
-                        self.stats['bad'] += 1
-                        self.warn('input', f'bad image skipped: {exc}')
-                        continue
-                return msg, clock.now().nanoseconds * 1e-9, time.perf_counter()
+            taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            if taken is None:
+                return None
+            return taken[0], clock.now().nanoseconds * 1e-9, time.perf_counter()
 
         before = self.input.taken
         with sub.handle:
@@ -433,9 +421,7 @@ class DetectorNode(Node):
         """
         Process one frame: sample, convert, infer, publish.
 
-        :param msg: a ``sensor_msgs/CompressedImage``, or a raw image as the worker takes it:
-            a :data:`~pedmtl_ros.ros.conversions.RawImage` read in place from its CDR (or a
-            ``sensor_msgs/Image`` where rclpy had to deserialise it)
+        :param msg: the image message
         :param received: ROS time in seconds at which the worker took it from the subscription
         :param received_perf: ``time.perf_counter()`` then
         """
@@ -454,7 +440,7 @@ class DetectorNode(Node):
             self.stats['bad'] += 1
             self.warn('input', f'bad image skipped: {exc}')
             return
-        if not isinstance(msg, CompressedImage):
+        if isinstance(msg, Image):
             self.report_large_image('input', len(msg.data), self.input_topic)
         stamp = conversions.stamp_to_seconds(msg.header.stamp)
         decision, reason = self.sampler.decide(stamp, size)
@@ -486,12 +472,11 @@ class DetectorNode(Node):
         if self.image_pub.get_subscription_count():
             if rgb.shape[:2] != tuple(size):  # decoded reduced: drawn at the camera's size
                 rgb = cv2.resize(rgb, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
-            image = conversions.rgb_to_image(annotate(rgb, table),
-                                             conversions.header_message(msg.header))
+            image = conversions.rgb_to_image(annotate(rgb, table), msg.header)
             self.report_large_image('annotated', len(image.data))
             self.image_pub.publish(image)
         if self.marker_pub.get_subscription_count():
-            self.marker_pub.publish(markers(table, conversions.header_message(msg.header)))
+            self.marker_pub.publish(markers(table, msg.header))
 
     def report_large_image(self, kind, nbytes, input_topic=None):
         """
