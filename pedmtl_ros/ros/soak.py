@@ -184,17 +184,15 @@ def resize_images(images, size):
     out = []
     for msg in images:
         if isinstance(msg, CompressedImage):
-            rgb = conversions.compressed_to_rgb(msg)
-        else:
-            rgb = conversions.image_to_rgb(msg)
-        rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_LINEAR)
-        if isinstance(msg, CompressedImage):
+            rgb = cv2.resize(conversions.compressed_to_rgb(msg), size,
+                             interpolation=cv2.INTER_LINEAR)
             png = 'png' in msg.format.lower()
-            ok, data = cv2.imencode('.png' if png else '.jpg', rgb[..., ::-1],
-                                    [] if png else [cv2.IMWRITE_JPEG_QUALITY, 90])
+            data = cv2.imencode('.png' if png else '.jpg', rgb[..., ::-1],
+                                [] if png else [cv2.IMWRITE_JPEG_QUALITY, 90])[1]
             out.append(CompressedImage(header=msg.header, format=msg.format,
                                        data=data.tobytes()))
         else:
+            rgb = cv2.resize(conversions.image_to_rgb(msg), size, interpolation=cv2.INTER_LINEAR)
             out.append(conversions.rgb_to_image(rgb, msg.header))
     return out
 
