@@ -460,6 +460,15 @@ def test_readme_parameter_table_matches_declared():
         assert description.strip() == PARAMETERS[name][1]
 
 
+def test_readme_runtime_knobs_match_declared():
+    from ros_harness import REPO
+    from pedmtl_ros.ros.detector_node import RUNTIME_PARAMETERS
+    text = (REPO / 'README.md').read_text()
+    line = text[text.index('Runtime knobs: '):]
+    listed = re.findall(r'`(\w+)`', line[:line.index('. ')])
+    assert listed and set(listed) == RUNTIME_PARAMETERS <= set(PARAMETERS)
+
+
 def _diagnostics(harness):
     from diagnostic_msgs.msg import DiagnosticArray
     received = []
