@@ -187,9 +187,12 @@ class StreamingEngine:
             :attr:`heads_parallel`, which :meth:`warm_up` may change
         :param max_detections: the most detections kept per frame
         :param optimize: run a copy of the model with batch norm folded into the convs, the
-            detector in channels-last memory format and the ConvLSTM in NCHW (or in the
-            format :meth:`warm_up` times faster), and keep each frame's first-layer ConvLSTM
-            input projection in a second ring so it is computed once instead of ``T`` times
+            detector in channels-last memory format (on the CPU its convolutions through
+            oneDNN with prepacked weights and the activation fused,
+            :func:`~pedmtl_ros.model.darknet.pack_convolutions`; the count in
+            :attr:`packed_layers`) and the ConvLSTM in NCHW (or in the format
+            :meth:`warm_up` times faster), and keep each frame's first-layer ConvLSTM input
+            projection in a second ring so it is computed once instead of ``T`` times
             (outputs equal the reference within 1e-4)
         :param lookahead: with ``optimize``, once a frame's result is out, run the next
             window's first ``T - 1`` ConvLSTM steps (its frames are all in) in a background
@@ -208,13 +211,20 @@ class StreamingEngine:
             raise ValueError('lookahead needs optimize=True (it keeps the input projections)')
         self.device = resolve_device(device)
         model = model.to(self.device).eval()
+        self.packed_layers = 0
         if optimize:
             import copy
-            from pedmtl_ros.model.darknet import fuse_batchnorm
+            from pedmtl_ros.model.darknet import fuse_batchnorm, pack_convolutions
             model = copy.deepcopy(model)
             fuse_batchnorm(model)
             # NHWC convolutions skip oneDNN's layout reorders: about 20% off the detector
             model = model.to(memory_format=torch.channels_last)
+            # and weights reordered once, with the leaky ReLU as a post-op: no second pass
+            # over each output (last: the packed weights cannot be copied or moved)
+            height, width = model.detector.input_size
+            images = torch.zeros((1, 3, height, width), device=self.device).contiguous(
+                memory_format=torch.channels_last)
+            self.packed_layers = pack_convolutions(model.detector.net, images)
             # the ConvLSTM NCHW until warm_up(choose_layout=True) times both: its gates are
             # channel slices (strided in NHWC) and its ring is NCHW, and a narrow head ran
             # faster NCHW, a wide one channels-last

@@ -177,3 +177,44 @@ def test_fuse_batchnorm_keeps_outputs():
     x = torch.rand(2, 3, 64, 96)
     with torch.no_grad():
         torch.testing.assert_close(fused(x), net(x), atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason='needs oneDNN')
+def test_pack_convolutions_keeps_outputs_at_other_sizes_and_layouts():
+    import copy
+    from pedmtl_ros.model.darknet import fuse_batchnorm, pack_convolutions, PackedConvLayer
+    net = Darknet(parse_cfg_text(TINY_CFG)).eval()
+    randomize_bn(net, seed=4)
+    packed = copy.deepcopy(net)
+    fuse_batchnorm(packed)
+    example = torch.rand(1, 3, 64, 96).contiguous(memory_format=torch.channels_last)
+    assert pack_convolutions(packed, example) == len(net.conv_layers)
+    assert all(isinstance(packed.layers[i], PackedConvLayer) for i in net.conv_layers)
+    assert 'post_op=leaky_relu' in repr(packed.layers[0])
+    assert 'post_op=none' in repr(packed.layers[net.conv_layers[-1]])  # the linear output
+    for shape, layout in (((1, 3, 64, 96), torch.channels_last),
+                          ((2, 3, 32, 64), torch.contiguous_format)):
+        x = torch.rand(shape).contiguous(memory_format=layout)
+        with torch.no_grad():
+            torch.testing.assert_close(packed(x), net(x), atol=1e-4, rtol=1e-4)
+
+
+def test_packed_conv_layer_refuses_what_it_cannot_fuse():
+    from pedmtl_ros.model.darknet import ConvLayer, PackedConvLayer
+    layer = ConvLayer(3, 4, 3, 1, 1, 1, True, torch.nn.LeakyReLU(0.1))
+    with pytest.raises(ValueError, match='batch norm folded first'):
+        PackedConvLayer(layer, (1, 3, 8, 8))
+    layer = ConvLayer(3, 4, 3, 1, 1, 1, False, torch.nn.Softmax(dim=1))
+    with pytest.raises(ValueError, match='cannot fuse activation Softmax'):
+        PackedConvLayer(layer, (1, 3, 8, 8))
+    layer = ConvLayer(3, 4, 3, 1, 1, 1, False, torch.nn.ReLU()).double()
+    with pytest.raises(ValueError, match='float32 CPU weights, got torch.float64'):
+        PackedConvLayer(layer, (1, 3, 8, 8))
+
+
+def test_pack_convolutions_leaves_other_dtypes_alone():
+    from pedmtl_ros.model.darknet import fuse_batchnorm, pack_convolutions
+    net = Darknet(parse_cfg_text(TINY_CFG)).eval().double()
+    fuse_batchnorm(net)
+    assert pack_convolutions(net, torch.rand(1, 3, 64, 96, dtype=torch.float64)) == 0
+    assert not any(type(layer).__name__ == 'PackedConvLayer' for layer in net.layers)

@@ -196,13 +196,18 @@ def test_engine_optimized_path_equals_reference(tiny_model, overrides):
                 assert max(abs(got[c] - want[c]) for c in want) < 1e-4, index
     assert all(layer.bn is None for layer in fast.model.modules()
                if hasattr(layer, 'bn'))
-    # the detector in NHWC; the ConvLSTM, whose gates are channel slices, in NCHW
+    # the detector in NHWC, its convolutions packed for oneDNN where it is there; the
+    # ConvLSTM, whose gates are channel slices, in NCHW
     convs = {part: [m.weight for m in getattr(fast.model, part).modules()
                     if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1)]
              for part in ('detector', 'intent')}
-    assert convs['detector'] and convs['intent']
+    if torch.backends.mkldnn.is_available():
+        assert fast.packed_layers == len(fast.detector.net.conv_layers)
+        assert not convs['detector']
+    else:
+        assert fast.packed_layers == 0 and convs['detector']
     assert all(w.is_contiguous(memory_format=torch.channels_last) for w in convs['detector'])
-    assert all(w.is_contiguous() for w in convs['intent'])
+    assert convs['intent'] and all(w.is_contiguous() for w in convs['intent'])
     assert any(getattr(layer, 'bn', None) is not None for layer in tiny_model.modules())
 
 

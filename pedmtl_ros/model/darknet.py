@@ -145,6 +145,105 @@ def fuse_batchnorm(module):
     return fused
 
 
+# oneDNN's names of the activations it can run as a convolution's post-op
+_POST_OPS = {nn.LeakyReLU: 'leaky_relu', nn.Identity: 'none', nn.ReLU: 'relu',
+             nn.Sigmoid: 'sigmoid'}
+
+
+class PackedConvLayer(nn.Module):
+    """
+    A batch-norm-folded :class:`ConvLayer` for CPU inference through oneDNN.
+
+    The weights are reordered once, into the blocked format oneDNN picks for the input size
+    given, instead of on every call, and the activation runs as the convolution's post-op
+    instead of as a second pass over the output. The output is that of the layer it replaces
+    (within float rounding), channels-last, for an input of any size. Inference only: the
+    packed weights are no parameters (they neither train nor save), and a module holding
+    them cannot be deep-copied.
+    """
+
+    def __init__(self, layer, input_shape):
+        """
+        Pack a layer's weights.
+
+        :param layer: a :class:`ConvLayer` without batch norm (:func:`fuse_batchnorm`), float32,
+            on the CPU, with a leaky, linear, relu or logistic activation
+        :param input_shape: ``[N, C_in, H, W]`` of the inputs it will see
+        :raises ValueError: for a layer with batch norm, another activation, dtype or device
+        """
+        super().__init__()
+        conv = layer.conv
+        if layer.bn is not None:
+            raise ValueError('PackedConvLayer needs the batch norm folded first '
+                             '(fuse_batchnorm)')
+        post_op = _POST_OPS.get(type(layer.act))
+        if post_op is None:
+            raise ValueError(f'PackedConvLayer cannot fuse activation {type(layer.act).__name__}')
+        if conv.weight.device.type != 'cpu' or conv.weight.dtype != torch.float32:
+            raise ValueError(f'PackedConvLayer packs float32 CPU weights, got '
+                             f'{conv.weight.dtype} on {conv.weight.device}')
+        self.args = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
+        self.post_op = post_op
+        self.scalars = [layer.act.negative_slope] if post_op == 'leaky_relu' else []
+        self.shape = (conv.out_channels, conv.in_channels // conv.groups) + conv.kernel_size
+        with torch.no_grad():
+            self.weight = torch.ops.mkldnn._reorder_convolution_weight(
+                conv.weight.detach(), *self.args, list(input_shape))  # opaque oneDNN tensor
+        self.bias = None if conv.bias is None else conv.bias.detach().clone()
+
+    def extra_repr(self):
+        """
+        Describe the layer.
+
+        :returns: the weight shape, stride, padding and post-op
+        """
+        return (f'weight={list(self.shape)}, stride={self.args[1]}, padding={self.args[0]}, '
+                f'post_op={self.post_op}')
+
+    def forward(self, x):
+        """
+        Apply the layer.
+
+        :param x: ``[N, C_in, H, W]`` float32
+        :returns: ``[N, filters, H', W']``, channels-last
+        """
+        pointwise = torch.ops.mkldnn._convolution_pointwise
+        return pointwise(x, self.weight, self.bias, *self.args, self.post_op, self.scalars, '')
+
+
+def pack_convolutions(net, images):
+    """
+    Replace a network's folded convolutions with :class:`PackedConvLayer` s, in place.
+
+    One forward pass on ``images`` records each layer's input size. Where oneDNN is missing,
+    or the network is not float32 on the CPU, nothing changes.
+
+    :param net: a :class:`Darknet` in eval mode, its batch norms folded (:func:`fuse_batchnorm`)
+    :param images: ``[N, channels, height, width]``, the size inference will use
+    :returns: the number of layers packed
+    """
+    if not (torch.backends.mkldnn.is_available() and images.device.type == 'cpu' and
+            images.dtype == torch.float32 and hasattr(torch.ops.mkldnn, '_convolution_pointwise')):
+        return 0
+    shapes = {}
+    hooks = [layer.register_forward_pre_hook(
+        lambda layer, inputs: shapes.__setitem__(layer, tuple(inputs[0].shape)))
+        for layer in net.layers if isinstance(layer, ConvLayer)]
+    try:
+        with torch.no_grad():
+            net(images)
+    finally:
+        for hook in hooks:
+            hook.remove()
+    packed = 0
+    for index, layer in enumerate(net.layers):
+        # the images ran through the network, so its weights are float32 on the CPU too
+        if isinstance(layer, ConvLayer) and layer.bn is None and type(layer.act) in _POST_OPS:
+            net.layers[index] = PackedConvLayer(layer, shapes[layer])
+            packed += 1
+    return packed
+
+
 class MaxPoolLayer(nn.Module):
     """``[maxpool]`` with Darknet's padding: ``padding // 2`` before, the rest after."""
 
