@@ -392,15 +392,18 @@ def cmd_bench(args):
     :returns: the exit code
     """
     from pedmtl_ros.bench import format_table, run_bench, to_json, write_plot
+    from pedmtl_ros.engine import pin_malloc
     from pedmtl_ros.inference import resolve_device
     resolve_device(args.device)
     try:
         peds = [int(v) for v in args.peds.split(',')]
     except ValueError:
         raise ValueError(f'--peds must be comma-separated integers, got {args.peds!r}') from None
+    pinned = pin_malloc()  # the node's allocator settings, before any model is loaded
     result = run_bench(args.config, peds, args.device, args.repeats, args.warmup,
                        vgg_divisor=args.vgg_divisor, checkpoint=args.checkpoint,
                        log=(lambda _: None) if args.json else print)
+    result['malloc_pinned'] = pinned
     if args.plot:
         write_plot(result, args.plot)
     print(to_json(result) if args.json else format_table(result))

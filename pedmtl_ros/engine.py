@@ -11,6 +11,7 @@ heads one after the other, since a frame's intention is then one step. No ROS he
 """
 
 from concurrent.futures import ThreadPoolExecutor, wait as futures_wait
+import ctypes
 from dataclasses import dataclass
 import math
 import statistics
@@ -587,3 +588,33 @@ class StreamingEngine:
         if math.isnan(p_cross):
             return INTENT_UNKNOWN
         return INTENT_CROSSING if p_cross >= self.intent_threshold else INTENT_NOT_CROSSING
+
+
+def pin_malloc(libc=None, mmap_threshold=32 << 20, trim_threshold=64 << 20):
+    """
+    Fix glibc's mmap and trim thresholds, so a process running the engine has one regime.
+
+    The node calls it first thing, and ``pedmtl bench`` too, so that the benchmark measures
+    frames as the node runs them (a few per cent faster in the trunk than under glibc's
+    dynamic thresholds, in BENCHMARKS.md).
+
+    Frames allocate and free blocks of several MB (about 17 MB in the soak; which tensor was
+    not traced). glibc serves such a block with mmap and returns it on free, until a free
+    raises its dynamic mmap threshold; from then on the block lives on the heap and stays
+    resident. That step came at a random time in a 10-minute soak (+17 MB, 5.8%, at 144 s),
+    which reads like growth. Fixed thresholds switch the dynamic adjustment off and keep
+    such blocks on the heap from the first frame, so warm-up reaches the high-water mark.
+
+    :param libc: the C library (``None``: load glibc; a parameter for tests)
+    :param mmap_threshold: bytes from which an allocation is mmapped (32 MiB, glibc's most)
+    :param trim_threshold: free bytes at the heap top before it is given back (64 MiB)
+    :returns: whether both thresholds were set (``False`` without glibc)
+    """
+    if libc is None:
+        try:
+            libc = ctypes.CDLL('libc.so.6')
+        except OSError:
+            return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    return bool(libc.mallopt(m_mmap_threshold, mmap_threshold) and
+                libc.mallopt(m_trim_threshold, trim_threshold))

@@ -125,6 +125,7 @@ def test_bench_cli_json(tmp_path, capsys):
     data = json.loads(capsys.readouterr().out)
     assert list(data['results'][0])[:5] == ['peds', 'detector_ms', 'detector_p95_ms',
                                             'single_shot_ms', 'single_shot_p95_ms']
+    assert data['malloc_pinned'] is True  # glibc here: the node's thresholds, as in the node
     assert main(['bench', '--peds', 'a,b']) == 2
 
 

@@ -259,23 +259,6 @@ def test_detector_node_use_sim_time(run):
     assert stop(process) == 0, log.read_text()[-4000:]
 
 
-def test_pin_malloc_sets_both_thresholds_or_says_it_could_not():
-    from pedmtl_ros.ros.detector_node import pin_malloc
-
-    class FakeLibc:
-        def __init__(self, result):
-            self.calls, self.result = [], result
-
-        def mallopt(self, option, value):
-            self.calls.append((option, value))
-            return self.result
-
-    libc = FakeLibc(1)
-    assert pin_malloc(libc, 1 << 20, 2 << 20) is True
-    assert libc.calls == [(-3, 1 << 20), (-1, 2 << 20)]  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD
-    assert pin_malloc(FakeLibc(0)) is False  # glibc refused (a value over its maximum)
-
-
 def test_spin_until_shutdown_takes_a_racing_shutdown_as_the_end():
     from pedmtl_ros.ros.detector_node import RCLError, spin_until_shutdown
     from rclpy.executors import ExternalShutdownException

@@ -6,7 +6,7 @@ import threading
 from conftest import randomize_bn, tiny_config
 import numpy as np
 from pedmtl_ros.config import INTENT_UNKNOWN
-from pedmtl_ros.engine import FeatureRing, StreamingEngine
+from pedmtl_ros.engine import FeatureRing, pin_malloc, StreamingEngine
 from pedmtl_ros.model.multitask import MultitaskNet
 import pytest
 import torch
@@ -502,3 +502,18 @@ def test_engine_head_threads_get_half_the_intra_op_threads(tiny_model):
             assert torch.get_num_threads() == 4  # the caller's own count is untouched
     finally:
         torch.set_num_threads(before)
+
+
+def test_pin_malloc_sets_both_thresholds_or_says_it_could_not():
+    class FakeLibc:
+        def __init__(self, result):
+            self.calls, self.result = [], result
+
+        def mallopt(self, option, value):
+            self.calls.append((option, value))
+            return self.result
+
+    libc = FakeLibc(1)
+    assert pin_malloc(libc, 1 << 20, 2 << 20) is True
+    assert libc.calls == [(-3, 1 << 20), (-1, 2 << 20)]  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD
+    assert pin_malloc(FakeLibc(0)) is False  # glibc refused (a value over its maximum)

@@ -9,7 +9,6 @@ parameters, QoS events).
 """
 
 from collections import deque
-import ctypes
 import math
 import os
 import sys
@@ -23,7 +22,7 @@ import numpy as np
 from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
 from pedmtl_ros.config import (dds_profile_set, INTENT_CROSSING, INTENT_UNKNOWN,
                                LARGE_IMAGES_PROFILE)
-from pedmtl_ros.engine import StreamingEngine
+from pedmtl_ros.engine import pin_malloc, StreamingEngine
 from pedmtl_ros.errors import MessageError, PedmtlError
 from pedmtl_ros.geometry import (ground_points, PIE_CAMERA_HEIGHT_M, PIE_CAMERA_PITCH_DEG,
                                  PIE_INTRINSICS, PIE_SIZE, scale_intrinsics)
@@ -704,32 +703,6 @@ def markers(table, header):
                      ('?' if math.isnan(row['p_cross']) else f'cross {row["p_cross"]:.2f}'))
         array.markers += [body, text]
     return array
-
-
-def pin_malloc(libc=None, mmap_threshold=32 << 20, trim_threshold=64 << 20):
-    """
-    Fix glibc's mmap and trim thresholds, so the node's resident memory has one regime.
-
-    Frames allocate and free blocks of several MB (about 17 MB in the soak; which tensor was
-    not traced). glibc serves such a block with mmap and returns it on free, until a free
-    raises its dynamic mmap threshold; from then on the block lives on the heap and stays
-    resident. That step came at a random time in a 10-minute soak (+17 MB, 5.8%, at 144 s),
-    which reads like growth. Fixed thresholds switch the dynamic adjustment off and keep
-    such blocks on the heap from the first frame, so warm-up reaches the high-water mark.
-
-    :param libc: the C library (``None``: load glibc; a parameter for tests)
-    :param mmap_threshold: bytes from which an allocation is mmapped (32 MiB, glibc's most)
-    :param trim_threshold: free bytes at the heap top before it is given back (64 MiB)
-    :returns: whether both thresholds were set (``False`` without glibc)
-    """
-    if libc is None:
-        try:
-            libc = ctypes.CDLL('libc.so.6')
-        except OSError:
-            return False
-    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
-    return bool(libc.mallopt(m_mmap_threshold, mmap_threshold) and
-                libc.mallopt(m_trim_threshold, trim_threshold))
 
 
 def spin_until_shutdown(node, spin=rclpy.spin, ok=rclpy.ok):
