@@ -343,7 +343,9 @@ class DetectorNode(Node):
             start = time.monotonic()
             heads = self.engine.warm_up(choose_heads=True, choose_layout=True)
             layout = self.engine.layout_ms
-            chosen = '' if layout is None else (
+            packed = self.engine.packed_layers
+            chosen = f'; {packed} detector convolutions prepacked for oneDNN' if packed else ''
+            chosen += '' if layout is None else (
                 f'; ConvLSTM {self.engine.intent_layout.replace("_", "-")} (intention '
                 f'{layout["nchw"]:.1f} ms a frame nchw, {layout["channels_last"]:.1f} '
                 'channels-last)')
