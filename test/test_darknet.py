@@ -212,9 +212,11 @@ def test_packed_conv_layer_refuses_what_it_cannot_fuse():
         PackedConvLayer(layer, (1, 3, 8, 8))
 
 
-def test_pack_convolutions_leaves_other_dtypes_alone():
+@pytest.mark.parametrize('dtype,enabled', [(torch.float64, True), (torch.float32, False)])
+def test_pack_convolutions_leaves_the_net_alone_without_float32_and_onednn(dtype, enabled):
     from pedmtl_ros.model.darknet import fuse_batchnorm, pack_convolutions
-    net = Darknet(parse_cfg_text(TINY_CFG)).eval().double()
+    net = Darknet(parse_cfg_text(TINY_CFG)).eval().to(dtype)
     fuse_batchnorm(net)
-    assert pack_convolutions(net, torch.rand(1, 3, 64, 96, dtype=torch.float64)) == 0
+    with torch.backends.mkldnn.flags(enabled=enabled):
+        assert pack_convolutions(net, torch.rand(1, 3, 64, 96, dtype=dtype)) == 0
     assert not any(type(layer).__name__ == 'PackedConvLayer' for layer in net.layers)

@@ -158,7 +158,7 @@ class PackedConvLayer(nn.Module):
     given, instead of on every call, and the activation runs as the convolution's post-op
     instead of as a second pass over the output. The output is that of the layer it replaces
     (within float rounding), channels-last, for an input of any size. Inference only: the
-    packed weights are no parameters (they neither train nor save), and a module holding
+    packed weights are not parameters (they neither train nor save), and a module holding
     them cannot be deep-copied.
     """
 
@@ -215,15 +215,19 @@ def pack_convolutions(net, images):
     """
     Replace a network's folded convolutions with :class:`PackedConvLayer` s, in place.
 
-    One forward pass on ``images`` records each layer's input size. Where oneDNN is missing,
-    or the network is not float32 on the CPU, nothing changes.
+    One forward pass on ``images`` records each layer's input size. Where oneDNN is missing or
+    switched off (``torch.backends.mkldnn``), or the images are not float32 on the CPU,
+    nothing changes.
 
     :param net: a :class:`Darknet` in eval mode, its batch norms folded (:func:`fuse_batchnorm`)
     :param images: ``[N, channels, height, width]``, the size inference will use
     :returns: the number of layers packed
     """
-    if not (torch.backends.mkldnn.is_available() and images.device.type == 'cpu' and
-            images.dtype == torch.float32 and hasattr(torch.ops.mkldnn, '_convolution_pointwise')):
+    mkldnn = torch.backends.mkldnn
+    if not (mkldnn.is_available() and mkldnn.enabled and images.device.type == 'cpu' and
+            images.dtype == torch.float32 and
+            hasattr(torch.ops.mkldnn, '_convolution_pointwise') and
+            hasattr(torch.ops.mkldnn, '_reorder_convolution_weight')):
         return 0
     shapes = {}
     hooks = [layer.register_forward_pre_hook(
