@@ -87,10 +87,11 @@ PARAMETERS = {
     'processing_rate': (0.0, 'frames per second sampled by stamp; 0 = the training rate '
                              'of the checkpoint (other rates change what the window means)',
                         (0.0, 240.0)),
-    'optimize': (True, 'fold batch norm into the convs, run the detector channels-last and '
-                       'the ConvLSTM in the layout warm-up timed faster, and compute the first '
-                       'ConvLSTM projection of each frame once (equal to the reference within '
-                       '1e-4)', None),
+    'optimize': (True, 'fold batch norm into the convs, run the detector channels-last (on '
+                       'the CPU through oneDNN, its weights prepacked once and the leaky ReLU '
+                       'fused; the startup log gives the count) and the ConvLSTM in the layout '
+                       'warm-up timed faster, and compute the first ConvLSTM projection of each '
+                       'frame once (equal to the reference within 1e-4)', None),
     'lookahead': (True, "with optimize: once a frame is out, run the next window's first "
                         'T - 1 ConvLSTM steps in the background, so a frame waits for one step '
                         '(the same arithmetic; the work moves into the idle time between '
