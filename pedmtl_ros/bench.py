@@ -158,7 +158,7 @@ def _stream_fps(engines, next_frame, frames, blocks, sync):
 
 
 def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats=5, warmup=2,
-              seed=0, vgg_divisor=1, checkpoint=None, log=print):
+              seed=0, vgg_divisor=1, checkpoint=None, log=print, precision='fp32'):
     """
     Measure every variant.
 
@@ -171,6 +171,9 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     :param vgg_divisor: 1 for VGG16 in the sequential branch, 4 for the reduced variant
     :param checkpoint: a checkpoint to time instead of a fresh ``config`` model
     :param log: where progress goes
+    :param precision: the optimized and lookahead engines' detector arithmetic (``fp32`` or
+        ``bf16``, :class:`~pedmtl_ros.engine.StreamingEngine`), and so the optimized
+        detector's alone; the other variants stay float32
     :returns: the JSON-ready result (median and p95 in ms per variant and count). Every
         variant, the detectors alone too, sees ``peds`` pedestrians a frame
         (:func:`scene_region`); a
@@ -195,9 +198,10 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
     frames = [rng.integers(0, 256, size + (3,), dtype=np.uint8) for _ in range(16)]
     parallel = StreamingEngine(model, device, conf_threshold=0.25)
     serial = StreamingEngine(model, device, conf_threshold=0.25, parallel=False)
-    optimized = StreamingEngine(model, device, conf_threshold=0.25, optimize=True)
+    optimized = StreamingEngine(model, device, conf_threshold=0.25, optimize=True,
+                                precision=precision)
     lookahead = StreamingEngine(model, device, conf_threshold=0.25, optimize=True,
-                                lookahead=True)
+                                lookahead=True, precision=precision)
     # as the node runs it: heads in parallel or in series and the ConvLSTM NCHW or
     # channels-last, whichever warm-up timed faster (the optimized engine chooses its layout)
     heads = lookahead.warm_up(choose_heads=True, choose_layout=True)
@@ -242,6 +246,7 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
                 with torch.inference_mode():
                     x = preprocess(next_frame(), detector_optimized.input_size,
                                    device).contiguous(memory_format=torch.channels_last)
+                    x = x.to(optimized.dtype)
                     found = detections_from_raw(detector_optimized(x), detector_optimized,
                                                 size, 0.25, 0.45)
             else:
@@ -334,7 +339,7 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
                 sync()
                 samples.append((time.perf_counter() - start) * 1e3)
         crop_ms = float(np.median(samples))
-    return {'config': model.config.name, 'device': str(device),
+    return {'config': model.config.name, 'device': str(device), 'precision': precision,
             'threads': torch.get_num_threads(), 'repeats': repeats,
             'sequential_backbone': sequential.name, 'results': results,
             'vgg16_crop_ms': crop_ms, 'stream_fps': throughput,

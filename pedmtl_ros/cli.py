@@ -315,7 +315,7 @@ def cmd_eval(args):
         checkpoint = args.checkpoint.format(layer=layer) if args.checkpoint else None
         result = evaluate(args.root, checkpoint, split=args.split, batch=args.batch,
                           device=args.device, cache_dir=args.cache, nms_threshold=args.nms,
-                          progress=not args.json)
+                          progress=not args.json, precision=args.precision)
         if layer is not None and result['tap_layer'] != layer:
             raise ValueError(f'{checkpoint} taps conv {result["tap_layer"]}, not {layer}')
         if args.out:
@@ -402,7 +402,7 @@ def cmd_bench(args):
     pinned = pin_malloc()  # the node's allocator settings, before any model is loaded
     result = run_bench(args.config, peds, args.device, args.repeats, args.warmup,
                        vgg_divisor=args.vgg_divisor, checkpoint=args.checkpoint,
-                       log=(lambda _: None) if args.json else print)
+                       log=(lambda _: None) if args.json else print, precision=args.precision)
     result['malloc_pinned'] = pinned
     if args.plot:
         write_plot(result, args.plot)
@@ -545,6 +545,9 @@ def build_parser():
     evaluation.add_argument('--out', help='write roc.png and eval.json here')
     evaluation.add_argument('--batch', type=int, default=8)
     evaluation.add_argument('--device', default='cpu')
+    evaluation.add_argument('--precision', default='fp32', choices=('fp32', 'bf16'),
+                            help="the detector's arithmetic, as detector_node's precision "
+                                 'parameter (fp32)')
     evaluation.add_argument('--cache', help='frame cache directory (~/.cache/pedmtl_ros)')
     evaluation.set_defaults(func=cmd_eval)
 
@@ -593,6 +596,8 @@ def build_parser():
     bench.add_argument('--warmup', type=int, default=2, help='untimed rounds first (2)')
     bench.add_argument('--vgg-divisor', type=int, default=1,
                        help='sequential backbone width divisor (1 = VGG16)')
+    bench.add_argument('--precision', default='fp32', choices=('fp32', 'bf16'),
+                       help="the optimized engines' detector arithmetic (fp32)")
     bench.add_argument('--json', action='store_true', help='print JSON')
     bench.add_argument('--plot', help='write a latency plot (PNG)')
     bench.set_defaults(func=cmd_bench)

@@ -24,6 +24,22 @@ import torch
 
 COST_RATE = 0.2  # how fast the running means of stage times follow the last frames
 RECHECK_EVERY = 50  # after warm_up(choose_heads=True), every 50th frame runs the other heads
+# the detector's arithmetic: float32 (the reference), or bfloat16, which oneDNN runs on the
+# matrix units of CPUs that have them (AMX) and which is not equal to the reference
+PRECISIONS = {'fp32': torch.float32, 'bf16': torch.bfloat16}
+
+
+def detector_dtype(precision):
+    """
+    Name the element type of a detector precision.
+
+    :param precision: ``fp32`` or ``bf16`` (:data:`PRECISIONS`)
+    :returns: the ``torch.dtype``
+    :raises ValueError: for another name
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f'precision must be one of {sorted(PRECISIONS)}, got {precision!r}')
+    return PRECISIONS[precision]
 
 
 class FeatureRing:
@@ -174,7 +190,7 @@ class StreamingEngine:
 
     def __init__(self, model, device='cpu', conf_threshold=0.25, nms_threshold=0.45,
                  intent_threshold=0.5, parallel=True, max_detections=300, optimize=False,
-                 lookahead=False):
+                 lookahead=False, precision='fp32'):
         """
         Prepare the model, the ring buffer and the two head threads.
 
@@ -203,13 +219,22 @@ class StreamingEngine:
             steps have longer to run than its trunk would lose on half the threads runs its
             trunk beside them, in a thread of its own, and only its intention step waits for
             them
-        :raises ValueError: for a bad device or threshold, or ``lookahead`` without
-            ``optimize``
+        :param precision: with ``optimize``, the detector's arithmetic: ``fp32`` (the
+            reference) or ``bf16`` (its convolutions in bfloat16, packed the same way: several
+            times faster on a CPU with AMX, slower on one without; the ConvLSTM stays float32,
+            and the detections differ from the reference by bfloat16's rounding)
+        :raises ValueError: for a bad device, threshold or precision, or ``lookahead`` or
+            ``bf16`` without ``optimize``
         """
         if not 0.0 <= intent_threshold <= 1.0:
             raise ValueError(f'intent_threshold must lie in [0, 1], got {intent_threshold}')
         if lookahead and not optimize:
             raise ValueError('lookahead needs optimize=True (it keeps the input projections)')
+        self.dtype = detector_dtype(precision)
+        if self.dtype != torch.float32 and not optimize:
+            raise ValueError(f'precision {precision!r} needs optimize=True (the reference path '
+                             'is float32)')
+        self.precision = precision
         self.device = resolve_device(device)
         model = model.to(self.device).eval()
         self.packed_layers = 0
@@ -222,9 +247,10 @@ class StreamingEngine:
             model = model.to(memory_format=torch.channels_last)
             # and weights reordered once, with the leaky ReLU as a post-op: no second pass
             # over each output (last: the packed weights cannot be copied or moved)
+            model.detector.to(self.dtype)
             height, width = model.detector.input_size
-            images = torch.zeros((1, 3, height, width), device=self.device).contiguous(
-                memory_format=torch.channels_last)
+            images = torch.zeros((1, 3, height, width), device=self.device,
+                                 dtype=self.dtype).contiguous(memory_format=torch.channels_last)
             self.packed_layers = pack_convolutions(model.detector.net, images)
             # the ConvLSTM NCHW until warm_up(choose_layout=True) times both: its gates are
             # channel slices (strided in NHWC) and its ring is NCHW, and a narrow head ran
@@ -327,7 +353,7 @@ class StreamingEngine:
     def _intent_from_gates(self, tap):
         # the new frame's input projection, once; the window's older ones are in the ring
         head = self.model.intent
-        gates = head.input_gates(tap)[0]
+        gates = head.input_gates(tap.float())[0]  # a bf16 detector's tap: the head is float32
         ahead, self._ahead = self._ahead, None
         if ahead is not None and not ahead.done():
             # the trunk ran beside the steps ahead: the ring takes this frame only after
@@ -487,7 +513,7 @@ class StreamingEngine:
             start = time.perf_counter()
             x = preprocess(image, self.detector.input_size, self.device)
             if self.optimize:
-                x = x.contiguous(memory_format=torch.channels_last)
+                x = x.contiguous(memory_format=torch.channels_last).to(self.dtype)
             tap, cache = self.detector.trunk(x)
             self.ring.push(tap[0])
             timings['trunk'] = (start, time.perf_counter())

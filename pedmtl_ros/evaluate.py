@@ -57,7 +57,7 @@ def parse_layers(text):
 
 @torch.no_grad()
 def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_dir=None,
-             conf_threshold=0.01, nms_threshold=0.45, progress=True):
+             conf_threshold=0.01, nms_threshold=0.45, progress=True, precision='fp32'):
     """
     Evaluate a checkpoint.
 
@@ -71,6 +71,9 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     :param nms_threshold: the NMS IoU threshold of the detections scored for AP (as the
         node's ``nms_threshold``)
     :param progress: draw progress bars
+    :param precision: the detector's arithmetic, as the engine's: ``fp32`` (the checkpoint as
+        it is) or ``bf16`` (its batch norm folded and the detector in bfloat16, the ConvLSTM
+        float32, as the node runs with ``precision:=bf16``)
     :returns: a JSON-ready dict: ``accuracy``, ``f1``, ``auc``, ``balanced_accuracy``,
         ``trivial_accuracy``, ``trivial_f1`` (the all-peds row), ``rows`` (each row's
         metrics, with ``ci95``: 95% intervals of AUC and balanced accuracy over its
@@ -81,11 +84,21 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
         ``map50_ignored_boxes``), ``pedestrian_ap50_by_height`` (AP and ground-truth count per
         :data:`HEIGHT_BINS` range), ``roc`` (all-peds curve), and facts
     :raises InputError: when the split has no clips with annotations
+    :raises ValueError: for an unknown precision
     """
+    from pedmtl_ros.engine import detector_dtype
     from pedmtl_ros.train import default_cache_dir
+    dtype = detector_dtype(precision)
     path = Path(checkpoint) if checkpoint else default_checkpoint()
     loaded = load_checkpoint(path, device)
     model, fps = loaded['model'], loaded['fps']
+    detector = model.detector
+    if dtype != torch.float32:
+        import copy
+        from pedmtl_ros.model.darknet import fuse_batchnorm
+        detector = copy.deepcopy(detector)
+        fuse_batchnorm(detector)
+        detector.to(dtype)
     dataset = pie.PieDataset(root)
     step, seq = frame_step(fps), model.config.seq_len
     cache = FrameCache(dataset, cache_dir or default_cache_dir(), model.detector.input_size,
@@ -114,9 +127,9 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
             chunk = torch.from_numpy(np.array(frames[start:start + batch]))
             # [B, H, W, 3] -> [B, 3, H, W]
             x = chunk.permute(0, 3, 1, 2).float().div_(255.0).to(device)
-            tap, trunk_cache = model.detector.trunk(x)
-            raw = model.detector.rest(trunk_cache)
-            taps.append(tap.cpu())
+            tap, trunk_cache = detector.trunk(x.to(dtype))
+            raw = detector.rest(trunk_cache)
+            taps.append(tap.float().cpu())  # the ConvLSTM is float32
             for b in range(x.shape[0]):
                 frame = (start + b) * step
                 gt = video.boxes.get(frame)
@@ -161,6 +174,7 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     if bar:
         bar.close()
     result = {'checkpoint': str(path), 'split': split, 'nms_threshold': nms_threshold,
+              'precision': precision,
               'fps': fps, 'seq_len': seq,
               'tap_layer': model.config.tap_layer, 'model': model.config.name,
               'association': 'ground-truth box -> its responsible (i, j, k) (oracle tracking)',

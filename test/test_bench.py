@@ -126,6 +126,15 @@ def test_bench_cli_json(tmp_path, capsys):
     assert list(data['results'][0])[:5] == ['peds', 'detector_ms', 'detector_p95_ms',
                                             'single_shot_ms', 'single_shot_p95_ms']
     assert data['malloc_pinned'] is True  # glibc here: the node's thresholds, as in the node
+    assert data['precision'] == 'fp32'
+    # the bf16 engines run every variant too (their detections near the float32 ones: the
+    # scene's count is checked in each variant)
+    code = main(['bench', '--checkpoint', str(_checkpoint(tmp_path)), '--peds', '1',
+                 '--repeats', '1', '--warmup', '0', '--vgg-divisor', '16', '--json',
+                 '--precision', 'bf16'])
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data['precision'] == 'bf16' and data['results'][0]['detector_optimized_ms'] > 0
     assert main(['bench', '--peds', 'a,b']) == 2
 
 

@@ -208,7 +208,7 @@ def test_packed_conv_layer_refuses_what_it_cannot_fuse():
     with pytest.raises(ValueError, match='cannot fuse activation Softmax'):
         PackedConvLayer(layer, (1, 3, 8, 8))
     layer = ConvLayer(3, 4, 3, 1, 1, 1, False, torch.nn.ReLU()).double()
-    with pytest.raises(ValueError, match='float32 CPU weights, got torch.float64'):
+    with pytest.raises(ValueError, match='float32 or bfloat16 CPU weights, got torch.float64'):
         PackedConvLayer(layer, (1, 3, 8, 8))
 
 

@@ -211,6 +211,41 @@ def test_engine_optimized_path_equals_reference(tiny_model, overrides):
     assert any(getattr(layer, 'bn', None) is not None for layer in tiny_model.modules())
 
 
+def test_engine_bf16_detector_stays_within_its_rounding_of_the_reference(tiny_model):
+    kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000}
+    with StreamingEngine(tiny_model, **kwargs) as ref, \
+            StreamingEngine(tiny_model, optimize=True, lookahead=True, precision='bf16',
+                            **kwargs) as half:
+        assert half.precision == 'bf16'
+        from pedmtl_ros.model.darknet import PackedConvLayer
+        dtypes = {p.dtype for p in half.model.detector.parameters()} | {
+            layer.bias.dtype for layer in half.detector.net.layers
+            if isinstance(layer, PackedConvLayer)}
+        assert dtypes == {torch.bfloat16}
+        assert {p.dtype for p in half.model.intent.parameters()} == {torch.float32}
+        if torch.backends.mkldnn.is_available():
+            assert half.packed_layers == len(half.detector.net.conv_layers)
+        gaps = []
+        for frame in _frames(6):
+            a, b = ref.process(frame), half.process(frame)
+            half.wait_ahead()
+            scores = {p.cell: p.score for p in b.pedestrians}
+            gaps += [abs(p.score - scores[p.cell]) for p in a.pedestrians if p.cell in scores]
+            if a.intent_ready:
+                p_cross = {p.cell: p.p_cross for p in b.pedestrians}
+                gaps += [abs(p.p_cross - p_cross[p.cell]) for p in a.pedestrians
+                         if p.cell in p_cross]
+        assert b.intent_ready and len(gaps) > 100
+        assert 0 < max(gaps) < 0.05  # not the reference, but near it
+
+
+def test_engine_rejects_an_unknown_precision_and_bf16_unoptimized(tiny_model):
+    with pytest.raises(ValueError, match="precision must be one of \\['bf16', 'fp32'\\]"):
+        StreamingEngine(tiny_model, optimize=True, precision='fp16')
+    with pytest.raises(ValueError, match="precision 'bf16' needs optimize=True"):
+        StreamingEngine(tiny_model, precision='bf16')
+
+
 @pytest.mark.parametrize('overrides', [{}, {'lstm_input_kernel': 1, 'lstm_deep_input_kernel': 1}])
 def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model, overrides):
     tiny_model = _variant(tiny_model, overrides)

@@ -124,6 +124,24 @@ def test_eval_cli_nms_threshold_is_recorded_and_checked(setup, capsys):
     assert '--nms must lie in [0, 1], got 1.5' in capsys.readouterr().err
 
 
+def test_eval_cli_precision_bf16_scores_as_fp32_within_its_rounding(setup, capsys):
+    root, checkpoints, cache = setup
+    args = ['eval', str(root), '--checkpoint', str(checkpoints[4]), '--json', '--cache',
+            str(cache)]
+    results = {}
+    for precision in ('fp32', 'bf16'):
+        assert main(args + ['--precision', precision]) == 0
+        results[precision] = json.loads(capsys.readouterr().out)
+    assert [r['precision'] for r in results.values()] == ['fp32', 'bf16']
+    fp32, bf16 = (r['rows']['all peds']['windows'] for r in results.values())
+    assert fp32['keys'] == bf16['keys'] and fp32['labels'] == bf16['labels'] and fp32['keys']
+    gaps = [abs(a - b) for a, b in zip(fp32['scores'], bf16['scores'])]
+    assert 0 < max(gaps) < 0.02  # bfloat16 changed the arithmetic, by little
+    with pytest.raises(SystemExit):
+        main(args + ['--precision', 'fp16'])
+    assert "invalid choice: 'fp16'" in capsys.readouterr().err
+
+
 def test_parse_layers():
     assert parse_layers('17..20') == [17, 18, 19, 20] and parse_layers('18') == [18]
     with pytest.raises(ValueError, match='N or A..B'):

@@ -145,6 +145,7 @@ def fuse_batchnorm(module):
     return fused
 
 
+PACKED_DTYPES = (torch.float32, torch.bfloat16)
 # oneDNN's names of the activations it can run as a convolution's post-op
 _POST_OPS = {nn.LeakyReLU: 'leaky_relu', nn.Identity: 'none', nn.ReLU: 'relu',
              nn.Sigmoid: 'sigmoid'}
@@ -166,8 +167,8 @@ class PackedConvLayer(nn.Module):
         """
         Pack a layer's weights.
 
-        :param layer: a :class:`ConvLayer` without batch norm (:func:`fuse_batchnorm`), float32,
-            on the CPU, with a leaky, linear, relu or logistic activation
+        :param layer: a :class:`ConvLayer` without batch norm (:func:`fuse_batchnorm`), float32
+            or bfloat16, on the CPU, with a leaky, linear, relu or logistic activation
         :param input_shape: ``[N, C_in, H, W]`` of the inputs it will see
         :raises ValueError: for a layer with batch norm, another activation, dtype or device
         """
@@ -179,8 +180,8 @@ class PackedConvLayer(nn.Module):
         post_op = _POST_OPS.get(type(layer.act))
         if post_op is None:
             raise ValueError(f'PackedConvLayer cannot fuse activation {type(layer.act).__name__}')
-        if conv.weight.device.type != 'cpu' or conv.weight.dtype != torch.float32:
-            raise ValueError(f'PackedConvLayer packs float32 CPU weights, got '
+        if conv.weight.device.type != 'cpu' or conv.weight.dtype not in PACKED_DTYPES:
+            raise ValueError(f'PackedConvLayer packs float32 or bfloat16 CPU weights, got '
                              f'{conv.weight.dtype} on {conv.weight.device}')
         self.args = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
         self.post_op = post_op
@@ -204,7 +205,7 @@ class PackedConvLayer(nn.Module):
         """
         Apply the layer.
 
-        :param x: ``[N, C_in, H, W]`` float32
+        :param x: ``[N, C_in, H, W]``, of the weights' dtype
         :returns: ``[N, filters, H', W']``, channels-last
         """
         pointwise = torch.ops.mkldnn._convolution_pointwise
@@ -216,8 +217,8 @@ def pack_convolutions(net, images):
     Replace a network's folded convolutions with :class:`PackedConvLayer` s, in place.
 
     One forward pass on ``images`` records each layer's input size. Where oneDNN is missing or
-    switched off (``torch.backends.mkldnn``), or the images are not float32 on the CPU,
-    nothing changes.
+    switched off (``torch.backends.mkldnn``), or the images are not float32 or bfloat16 on
+    the CPU (the network's dtype), nothing changes.
 
     :param net: a :class:`Darknet` in eval mode, its batch norms folded (:func:`fuse_batchnorm`)
     :param images: ``[N, channels, height, width]``, the size inference will use
@@ -225,7 +226,7 @@ def pack_convolutions(net, images):
     """
     mkldnn = torch.backends.mkldnn
     if not (mkldnn.is_available() and mkldnn.enabled and images.device.type == 'cpu' and
-            images.dtype == torch.float32 and
+            images.dtype in PACKED_DTYPES and
             hasattr(torch.ops.mkldnn, '_convolution_pointwise') and
             hasattr(torch.ops.mkldnn, '_reorder_convolution_weight')):
         return 0
@@ -241,7 +242,7 @@ def pack_convolutions(net, images):
             hook.remove()
     packed = 0
     for index, layer in enumerate(net.layers):
-        # the images ran through the network, so its weights are float32 on the CPU too
+        # the images ran through the network, so its weights are of their dtype, on the CPU
         if isinstance(layer, ConvLayer) and layer.bn is None and type(layer.act) in _POST_OPS:
             net.layers[index] = PackedConvLayer(layer, shapes[layer])
             packed += 1

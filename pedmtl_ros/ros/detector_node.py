@@ -92,6 +92,10 @@ PARAMETERS = {
                        'fused; the startup log gives the count) and the ConvLSTM in the layout '
                        'warm-up timed faster, and compute the first ConvLSTM projection of each '
                        'frame once (equal to the reference within 1e-4)', None),
+    'precision': ('fp32', 'with optimize: the detector arithmetic, fp32 (the reference) or bf16 '
+                          '(bfloat16, on the matrix units of CPUs with AMX: frames about 40% '
+                          'faster there, slower without; detections within its rounding)',
+                  ('fp32', 'bf16')),
     'lookahead': (True, "with optimize: once a frame is out, run the next window's first "
                         'T - 1 ConvLSTM steps in the background, so a frame waits for one step '
                         '(the same arithmetic; the work moves into the idle time between '
@@ -230,7 +234,8 @@ class DetectorNode(Node):
         self.engine = StreamingEngine(loaded['model'], p['device'], p['conf_threshold'],
                                       p['nms_threshold'], p['intent_threshold'],
                                       optimize=p['optimize'],
-                                      lookahead=p['optimize'] and p['lookahead'])
+                                      lookahead=p['optimize'] and p['lookahead'],
+                                      precision=p['precision'])
         self.add_post_set_parameters_callback(self.on_parameters_set)
         # the worker warms the engine up first, from its own thread (see _work), and the
         # image subscription comes after: no image is taken, or dropped, while it does
@@ -346,6 +351,7 @@ class DetectorNode(Node):
             layout = self.engine.layout_ms
             packed = self.engine.packed_layers
             chosen = f'; {packed} detector convolutions prepacked for oneDNN' if packed else ''
+            chosen += f'; detector in {self.engine.precision}'
             chosen += '' if layout is None else (
                 f'; ConvLSTM {self.engine.intent_layout.replace("_", "-")} (intention '
                 f'{layout["nchw"]:.1f} ms a frame nchw, {layout["channels_last"]:.1f} '
