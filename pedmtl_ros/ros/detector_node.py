@@ -93,8 +93,8 @@ PARAMETERS = {
                        'warm-up timed faster, and compute the first ConvLSTM projection of each '
                        'frame once (equal to the reference within 1e-4)', None),
     'precision': ('fp32', 'with optimize: the detector arithmetic, fp32 (the reference) or bf16 '
-                          '(bfloat16, on the matrix units of CPUs with AMX: frames about 40% '
-                          'faster there, slower without; detections within its rounding)',
+                          '(bfloat16, on the matrix units of CPUs with AMX: about 40% less '
+                          'time a frame there, slower without; detections within its rounding)',
                   ('fp32', 'bf16')),
     'lookahead': (True, "with optimize: once a frame is out, run the next window's first "
                         'T - 1 ConvLSTM steps in the background, so a frame waits for one step '
