@@ -42,6 +42,31 @@ def detector_dtype(precision):
     return PRECISIONS[precision]
 
 
+def prepare_detector(detector, dtype, input_shape, device):
+    """
+    Turn a detector into the optimized engine's, in place (inference only).
+
+    Batch norm is folded into the convolutions; the detector goes channels-last (NHWC
+    convolutions skip oneDNN's layout reorders: about 20% off it) and to ``dtype``; then on
+    the CPU its convolutions are packed for oneDNN, each weight reordered once with the
+    activation as a post-op (:func:`~pedmtl_ros.model.darknet.pack_convolutions`). Packing
+    comes last: packed weights cannot be copied or moved.
+
+    :param detector: a :class:`~pedmtl_ros.model.yolov2.YOLOv2` in eval mode (a copy: it
+        changes)
+    :param dtype: ``torch.float32`` or ``torch.bfloat16`` (:func:`detector_dtype`)
+    :param input_shape: ``(N, 3, H, W)`` of the images it will see
+    :param device: where it is
+    :returns: the number of convolutions packed
+    """
+    from pedmtl_ros.model.darknet import fuse_batchnorm, pack_convolutions
+    fuse_batchnorm(detector)
+    detector.to(memory_format=torch.channels_last)
+    detector.to(dtype)
+    images = torch.zeros(input_shape, device=device, dtype=dtype)
+    return pack_convolutions(detector.net, images.contiguous(memory_format=torch.channels_last))
+
+
 class FeatureRing:
     """A fixed-capacity ring of feature maps, preallocated on the device."""
 
@@ -220,9 +245,10 @@ class StreamingEngine:
             trunk beside them, in a thread of its own, and only its intention step waits for
             them
         :param precision: with ``optimize``, the detector's arithmetic: ``fp32`` (the
-            reference) or ``bf16`` (its convolutions in bfloat16, packed the same way: several
-            times faster on a CPU with AMX, slower on one without; the ConvLSTM stays float32,
-            and the detections differ from the reference by bfloat16's rounding)
+            reference) or ``bf16`` (its convolutions in bfloat16, packed the same way: about
+            1.5 times as fast on this project's CPU, which has AMX, and slower on one without;
+            the ConvLSTM stays float32, and the detections differ from the reference by
+            bfloat16's rounding)
         :raises ValueError: for a bad device, threshold or precision, or ``lookahead`` or
             ``bf16`` without ``optimize``
         """
@@ -240,18 +266,10 @@ class StreamingEngine:
         self.packed_layers = 0
         if optimize:
             import copy
-            from pedmtl_ros.model.darknet import fuse_batchnorm, pack_convolutions
             model = copy.deepcopy(model)
-            fuse_batchnorm(model)
-            # NHWC convolutions skip oneDNN's layout reorders: about 20% off the detector
-            model = model.to(memory_format=torch.channels_last)
-            # and weights reordered once, with the leaky ReLU as a post-op: no second pass
-            # over each output (last: the packed weights cannot be copied or moved)
-            model.detector.to(self.dtype)
             height, width = model.detector.input_size
-            images = torch.zeros((1, 3, height, width), device=self.device,
-                                 dtype=self.dtype).contiguous(memory_format=torch.channels_last)
-            self.packed_layers = pack_convolutions(model.detector.net, images)
+            self.packed_layers = prepare_detector(model.detector, self.dtype,
+                                                  (1, 3, height, width), self.device)
             # the ConvLSTM NCHW until warm_up(choose_layout=True) times both: its gates are
             # channel slices (strided in NHWC) and its ring is NCHW, and a narrow head ran
             # faster NCHW, a wide one channels-last

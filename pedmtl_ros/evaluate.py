@@ -71,9 +71,10 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     :param nms_threshold: the NMS IoU threshold of the detections scored for AP (as the
         node's ``nms_threshold``)
     :param progress: draw progress bars
-    :param precision: the detector's arithmetic, as the engine's: ``fp32`` (the checkpoint as
-        it is) or ``bf16`` (its batch norm folded and the detector in bfloat16, the ConvLSTM
-        float32, as the node runs with ``precision:=bf16``)
+    :param precision: the detector's arithmetic: ``fp32`` (the checkpoint as it is) or
+        ``bf16`` (the detector as the optimized engine runs it in bfloat16,
+        :func:`~pedmtl_ros.engine.prepare_detector`, the ConvLSTM float32: as the node runs
+        with ``precision:=bf16``)
     :returns: a JSON-ready dict: ``accuracy``, ``f1``, ``auc``, ``balanced_accuracy``,
         ``trivial_accuracy``, ``trivial_f1`` (the all-peds row), ``rows`` (each row's
         metrics, with ``ci95``: 95% intervals of AUC and balanced accuracy over its
@@ -86,19 +87,17 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     :raises InputError: when the split has no clips with annotations
     :raises ValueError: for an unknown precision
     """
-    from pedmtl_ros.engine import detector_dtype
+    from pedmtl_ros.engine import detector_dtype, prepare_detector
     from pedmtl_ros.train import default_cache_dir
     dtype = detector_dtype(precision)
     path = Path(checkpoint) if checkpoint else default_checkpoint()
     loaded = load_checkpoint(path, device)
     model, fps = loaded['model'], loaded['fps']
     detector = model.detector
-    if dtype != torch.float32:
+    if dtype != torch.float32:  # as the optimized engine runs it, at this batch size
         import copy
-        from pedmtl_ros.model.darknet import fuse_batchnorm
         detector = copy.deepcopy(detector)
-        fuse_batchnorm(detector)
-        detector.to(dtype)
+        prepare_detector(detector, dtype, (batch, 3) + tuple(detector.input_size), device)
     dataset = pie.PieDataset(root)
     step, seq = frame_step(fps), model.config.seq_len
     cache = FrameCache(dataset, cache_dir or default_cache_dir(), model.detector.input_size,
@@ -127,7 +126,9 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
             chunk = torch.from_numpy(np.array(frames[start:start + batch]))
             # [B, H, W, 3] -> [B, 3, H, W]
             x = chunk.permute(0, 3, 1, 2).float().div_(255.0).to(device)
-            tap, trunk_cache = detector.trunk(x.to(dtype))
+            if dtype != torch.float32:
+                x = x.contiguous(memory_format=torch.channels_last).to(dtype)
+            tap, trunk_cache = detector.trunk(x)
             raw = detector.rest(trunk_cache)
             taps.append(tap.float().cpu())  # the ConvLSTM is float32
             for b in range(x.shape[0]):
