@@ -290,6 +290,29 @@ def test_detector_node_bad_checkpoint_stops_with_one_line(tmp_path):
     assert lines == [f'detector_node: error: {bad}: truncated: 4 bytes']
 
 
+def test_detector_node_runs_its_detector_in_bf16_when_asked(run):
+    _, harness, log = run(precision='bf16')
+    stamps = [700.0 + i / FPS for i in range(SEQ + 1)]
+    _send(harness, stamps)
+    assert harness.wait_for(lambda: len(harness.clouds) == len(stamps), 20), log.read_text()
+    assert 'detector in bf16' in log.read_text()
+    table = cloud_to_table(harness.clouds[-1])
+    assert len(table) > 0 and ((table['intent'] == 0) | (table['intent'] == 1)).all()
+    assert ((table['p_cross'] >= 0) & (table['p_cross'] <= 1)).all()
+
+
+def test_detector_node_bf16_without_optimize_stops_with_one_line(checkpoint):
+    from ros_harness import ros_env
+    import subprocess
+    run = subprocess.run([str(NODE), '--ros-args', '-p', f'checkpoint:={checkpoint}', '-p',
+                          'optimize:=false', '-p', 'precision:=bf16'],
+                         env=ros_env(98), capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2
+    lines = [line for line in run.stderr.splitlines() if line.strip()]
+    assert lines == ["detector_node: error: precision 'bf16' needs optimize=True (the "
+                     'reference path is float32)']
+
+
 def test_detector_node_diagnostics_report_stale_input(run):
     from diagnostic_msgs.msg import DiagnosticArray
     _, harness, _ = run(stale_after_s=0.2)
