@@ -278,16 +278,22 @@ def test_spin_until_shutdown_takes_a_racing_shutdown_as_the_end():
         spin_until_shutdown(None, raising(ValueError('x')), ok=lambda: False)
 
 
-def test_detector_node_bad_checkpoint_stops_with_one_line(tmp_path):
+def _startup_failure(domain, *params):
+    # the node started with these NAME:=VALUE parameters: its exit code and stderr lines
     from ros_harness import ros_env
     import subprocess
+    args = [str(NODE), '--ros-args']
+    for param in params:
+        args += ['-p', param]
+    run = subprocess.run(args, env=ros_env(domain), capture_output=True, text=True, timeout=60)
+    return run.returncode, [line for line in run.stderr.splitlines() if line.strip()]
+
+
+def test_detector_node_bad_checkpoint_stops_with_one_line(tmp_path):
     bad = tmp_path / 'bad.safetensors'
     bad.write_bytes(b'junk')
-    run = subprocess.run([str(NODE), '--ros-args', '-p', f'checkpoint:={bad}'],
-                         env=ros_env(99), capture_output=True, text=True, timeout=60)
-    assert run.returncode == 2
-    lines = [line for line in run.stderr.splitlines() if line.strip()]
-    assert lines == [f'detector_node: error: {bad}: truncated: 4 bytes']
+    assert _startup_failure(99, f'checkpoint:={bad}') == (
+        2, [f'detector_node: error: {bad}: truncated: 4 bytes'])
 
 
 def test_detector_node_runs_its_detector_in_bf16_when_asked(run):
@@ -302,15 +308,10 @@ def test_detector_node_runs_its_detector_in_bf16_when_asked(run):
 
 
 def test_detector_node_bf16_without_optimize_stops_with_one_line(checkpoint):
-    from ros_harness import ros_env
-    import subprocess
-    run = subprocess.run([str(NODE), '--ros-args', '-p', f'checkpoint:={checkpoint}', '-p',
-                          'optimize:=false', '-p', 'precision:=bf16'],
-                         env=ros_env(98), capture_output=True, text=True, timeout=60)
-    assert run.returncode == 2
-    lines = [line for line in run.stderr.splitlines() if line.strip()]
-    assert lines == ["detector_node: error: precision 'bf16' needs optimize=True (the "
-                     'reference path is float32)']
+    assert _startup_failure(98, f'checkpoint:={checkpoint}', 'optimize:=false',
+                            'precision:=bf16') == (
+        2, ["detector_node: error: precision 'bf16' needs optimize=True (the reference path "
+            'is float32)'])
 
 
 def test_detector_node_diagnostics_report_stale_input(run):
