@@ -448,8 +448,13 @@ def test_engine_warm_up_chooses_the_faster_heads_and_keeps_the_outputs(tiny_mode
         assert chosen.heads_parallel == (timed['parallel_ms'] <= timed['serial_ms'])
         assert len(chosen.ring) == 0 and len(chosen.gates) == 0
         for want_parallel in (True, False):  # either way, the same outputs
+            # the running choice keeps the faster way: make it the wanted one, or a warm-up
+            # that found the other faster switches back to it at the first full window
             chosen.heads_parallel = want_parallel
+            chosen.costs['heads_parallel'], chosen.costs['heads_series'] = \
+                (0.0, 1.0) if want_parallel else (1.0, 0.0)
             b = _same_intention_after_reset(plain, chosen, frames)
+            assert chosen.heads_parallel == want_parallel
             if not want_parallel:  # one head after the other, in the caller's thread
                 assert b.timings['detector'][1] <= b.timings['intent'][0]
 
