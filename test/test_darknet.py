@@ -88,6 +88,24 @@ def test_maxpool_matches_c_loop(size, stride, pad, h, w):
     np.testing.assert_array_equal(got.numpy(), forward_maxpool(x.numpy(), size, stride, pad))
 
 
+def test_maxpool_training_gradient_matches_the_strided_views():
+    # in training the layer pools with max_pool2d; without autograd, with strided views
+    layer = MaxPoolLayer(2, 2, 1)
+    x = torch.randn(2, 3, 6, 8, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(2, 3, 3, 4, dtype=torch.float64)
+    (layer(x) * weight).sum().backward()
+    with torch.no_grad():
+        pooled = layer(x)
+    views = torch.stack([x[..., dy::2, dx::2] for dy in (0, 1) for dx in (0, 1)])
+    want = torch.zeros_like(x)
+    winner = views.argmax(0)  # [2, 3, 3, 4]: which of the four views holds each maximum
+    for index, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+        want[..., dy::2, dx::2] = weight * (winner == index)
+    assert x.grad is not None
+    torch.testing.assert_close(x.grad, want, rtol=0, atol=0)
+    torch.testing.assert_close(layer(x).detach(), pooled, rtol=0, atol=0)
+
+
 def test_batchnorm_eval_uses_darknet_epsilon():
     bn = DarknetBatchNorm(3)
     randomize_bn(bn, seed=1)
@@ -108,6 +126,43 @@ def test_batchnorm_train_updates_rolling_statistics():
     m = BN_MOMENTUM
     torch.testing.assert_close(bn.running_mean, m * batch_mean)
     torch.testing.assert_close(bn.running_var, (1 - m) + m * batch_var)
+
+
+def darknet_train_bn(bn, x):
+    """Normalise by the batch statistics as Darknet's ``forward_batchnorm_layer`` does."""
+    mean, var = x.mean(dim=(0, 2, 3)), x.var(dim=(0, 2, 3), unbiased=True)
+    scale = bn.weight / (var.sqrt() + 1e-6)
+    return x * scale.view(1, -1, 1, 1) + (bn.bias - mean * scale).view(1, -1, 1, 1)
+
+
+@pytest.mark.parametrize('shape', [(2, 3, 4, 5), (1, 2, 1, 3), (8, 4, 9, 16)])
+def test_batchnorm_train_matches_darknet_form_and_its_gradient(shape):
+    # the fused training op differs from Darknet's form only where the epsilon sits
+    bn = DarknetBatchNorm(shape[1]).double().train()
+    randomize_bn(bn, seed=2)
+    x = (torch.randn(shape, dtype=torch.float64) * 2 + 1).requires_grad_()
+    weight = torch.randn(shape, dtype=torch.float64)
+    got = bn(x)
+    grads = torch.autograd.grad((got * weight).sum(), (x, bn.weight, bn.bias))
+    want = darknet_train_bn(bn, x)
+    wants = torch.autograd.grad((want * weight).sum(), (x, bn.weight, bn.bias))
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    for grad, expected in zip(grads, wants):
+        torch.testing.assert_close(grad, expected, rtol=1e-4, atol=1e-4)
+    # and not by chance: without the unbiased-variance factor they part by more than 1e-5
+    assert (got - want).abs().max() < 1e-5 < (torch.nn.functional.batch_norm(
+        x, None, None, bn.weight, bn.bias, True, 0.0, 1e-12) - want).abs().max()
+
+
+def test_batchnorm_train_one_value_a_channel_returns_the_bias():
+    bn = DarknetBatchNorm(3).train()
+    randomize_bn(bn, seed=3)
+    mean, var = bn.running_mean.clone(), bn.running_var.clone()
+    x = torch.randn(1, 3, 1, 1)
+    torch.testing.assert_close(bn(x), bn.bias.detach().view(1, 3, 1, 1))
+    m = BN_MOMENTUM
+    torch.testing.assert_close(bn.running_mean, (1 - m) * mean + m * x.flatten())
+    torch.testing.assert_close(bn.running_var, (1 - m) * var)
 
 
 def test_darknet_paper_cfg_shapes():

@@ -134,8 +134,10 @@ class ConvLSTMHead(nn.Module):
         """
         states = list(states) if states is not None else [None] * len(self.cells)
         h_gates = list(h_gates) if h_gates is not None else [None] * len(self.cells)
-        for t in range(gates.shape[1]):
-            states[0] = self.cells[0].step(gates[:, t], states[0], h_gates[0])
+        # unbind, not gates[:, t]: in training the backward of T selections zero-fills a
+        # gradient of the whole window for each, that of one unbind stacks the T slices once
+        for x_gates in gates.unbind(1):  # T' of [N, 4 * hidden[0], H / pool, W / pool]
+            states[0] = self.cells[0].step(x_gates, states[0], h_gates[0])
             x = states[0][0]
             for index in range(1, len(self.cells)):
                 cell = self.cells[index]

@@ -2,10 +2,13 @@
 Build a Darknet network from cfg sections, reproducing Darknet's layer semantics.
 
 Darknet conventions kept here: leaky ReLU slope 0.1; batch norm as
-``(x - mean) / (sqrt(var) + 1e-6)``; maxpool output
+``(x - mean) / (sqrt(var) + 1e-6)`` (training's fused form differs only in where the epsilon
+sits: :class:`DarknetBatchNorm`); maxpool output
 ``(w + padding - size) // stride + 1`` with ``padding // 2`` on the top-left; ``route`` indices
 relative to the current layer; ``reorg`` indexed exactly as ``reorg_cpu`` (forward=0) indexes.
 """
+
+import math
 
 from pedmtl_ros.errors import ConfigError
 import torch
@@ -13,6 +16,9 @@ from torch import nn
 import torch.nn.functional as F
 
 BN_EPS = 1e-6
+# under the square root in training's fused batch norm: 1 / sqrt(1e-12) is Darknet's
+# 1 / (0 + 1e-6) on a constant channel
+TRAIN_BN_EPS = 1e-12
 # Darknet updates rolling statistics at 0.01 over 80k+ iterations; the short CPU trainings
 # here move the weights too fast for such a slow average, so they use PyTorch's 0.1
 BN_MOMENTUM = 0.1
@@ -24,8 +30,14 @@ class DarknetBatchNorm(nn.Module):
     Batch norm with Darknet's epsilon placement: ``(x - mean) / (sqrt(var) + 1e-6)``.
 
     ``weight`` holds Darknet's ``scales``, ``bias`` its ``biases``; the rolling statistics are
-    buffers. Training uses the batch statistics (unbiased variance, as Darknet does) and
-    updates the rolling ones at :data:`BN_MOMENTUM`.
+    buffers, updated in training at :data:`BN_MOMENTUM` with the unbiased batch variance, as
+    Darknet does. Inference (and :func:`fuse_batchnorm`) uses Darknet's form exactly. Training
+    normalises with PyTorch's fused batch norm, ``(x - mean) / sqrt(var + 1e-12)`` over the
+    biased batch variance, its weight scaled to Darknet's unbiased one. Its forward and
+    backward passes take a quarter to a third of the time of the same arithmetic spelled out
+    (25.8 against 76.5 ms at ``[8, 16, 180, 320]`` on this project's CPU). The two forms
+    differ only in where the epsilon sits, by about ``1e-6 / sqrt(var)`` relative (both give
+    about ``1e6`` on a constant channel).
     """
 
     def __init__(self, channels):
@@ -47,15 +59,22 @@ class DarknetBatchNorm(nn.Module):
         :param x: ``[N, C, H, W]``
         :returns: ``[N, C, H, W]``
         """
+        count = x.numel() // x.shape[1]  # values a channel
+        if self.training and count > 1:
+            # the fused op divides by the biased deviation, sqrt((count - 1) / count) times
+            # Darknet's unbiased one: the weight takes that factor
+            weight = self.weight * math.sqrt((count - 1) / count)
+            return F.batch_norm(x, self.running_mean, self.running_var, weight, self.bias,
+                                True, BN_MOMENTUM, TRAIN_BN_EPS)
         if self.training:
+            # one value a channel: it is its own mean, with no variance, and leaves the bias
             mean = x.mean(dim=(0, 2, 3))
-            var = x.var(dim=(0, 2, 3), unbiased=True) if x.numel() > x.shape[1] else \
-                torch.zeros_like(mean)
             with torch.no_grad():
                 self.running_mean.mul_(1 - BN_MOMENTUM).add_(BN_MOMENTUM * mean)
-                self.running_var.mul_(1 - BN_MOMENTUM).add_(BN_MOMENTUM * var)
-        else:
-            mean, var = self.running_mean, self.running_var
+                self.running_var.mul_(1 - BN_MOMENTUM)
+            return (x - mean[None, :, None, None]) * (self.weight / BN_EPS)[None, :, None, None] \
+                + self.bias[None, :, None, None]
+        mean, var = self.running_mean, self.running_var
         scale = self.weight / (var.sqrt() + BN_EPS)
         shift = self.bias - mean * scale
         return x * scale[None, :, None, None] + shift[None, :, None, None]
@@ -282,7 +301,12 @@ class MaxPoolLayer(nn.Module):
         h, w = x.shape[-2:]
         oh, ow = self.out_size(h), self.out_size(w)
         s = self.stride
-        if self.size == s and oh * s <= h and ow * s <= w:
+        inside = self.size == s and oh * s <= h and ow * s <= w
+        if inside and torch.is_grad_enabled() and x.requires_grad:
+            # in training, max_pool2d: its backward scatters through the saved indices, where
+            # that of the strided views below compares and masks the whole input s * s times
+            return F.max_pool2d(x, s, s)
+        if inside:
             # non-overlapping windows inside the image: the elementwise max of the s * s
             # strided views, about 8x faster on the CPU than max_pool2d or amax over a
             # reshape (measured at 8x360x640, one thread: 1.3 ms against 10.9 and 15.3)
