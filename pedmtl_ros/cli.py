@@ -264,7 +264,7 @@ def cmd_train(args):
                          batch_size=args.batch, lr=args.lr, patience=args.patience,
                          seed=args.seed, tap_layer=args.layer,
                          steps_per_epoch=args.steps_per_epoch, val_samples=args.val_samples,
-                         schedule=args.schedule, device=args.device,
+                         schedule=args.schedule, device=args.device, amp=args.amp,
                          lstm_hidden=_widths(args.lstm_hidden), lstm_kernel=args.lstm_kernel,
                          lstm_input_kernel=args.lstm_input_kernel,
                          lstm_deep_input_kernel=args.lstm_deep_input_kernel,
@@ -529,6 +529,9 @@ def build_parser():
     train.add_argument('--iou-loss', type=float, default=0.0,
                        help="weight of a 1 - GIoU box loss beside Darknet's (0: Darknet's only)")
     train.add_argument('--device', default='cpu')
+    train.add_argument('--amp', action='store_true',
+                       help='bfloat16 autocast on the CPU too (always on with cuda); fast on '
+                            'CPUs with AMX')
     train.add_argument('--cache', help='frame cache directory (~/.cache/pedmtl_ros)')
     train.set_defaults(func=cmd_train)
 

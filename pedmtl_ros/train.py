@@ -78,6 +78,9 @@ class TrainConfig:
     :param iou_weight: weight of the region loss's ``1 - GIoU`` box term
         (:class:`~pedmtl_ros.model.loss.RegionLossConfig`; 0: Darknet's loss)
     :param device: ``cpu`` or ``cuda``
+    :param amp: bfloat16 autocast on the CPU as well (on CUDA it is always on): the
+        convolutions run on the matrix units of CPUs that have them (AMX), and the edge16
+        detector's step takes about 0.6 of its float32 time on this project's CPU
     :param cache_dir: where decoded frames are cached
     """
 
@@ -103,6 +106,7 @@ class TrainConfig:
     intent_pool: int = None
     iou_weight: float = 0.0
     device: str = 'cpu'
+    amp: bool = False
     cache_dir: str = ''
 
     def __post_init__(self):
@@ -275,7 +279,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
     net = {'detector': model.detector, 'auxiliary': model.intent, 'multitask': model}[config.mode]
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
-    use_amp = device.type == 'cuda'
+    use_amp = device.type == 'cuda' or config.amp
     anchors = model.detector.anchors
     box_loss = RegionLossConfig(iou_scale=config.iou_weight)
 

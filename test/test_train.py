@@ -48,6 +48,17 @@ def test_train_loss_falls(tiny_set, tmp_path, mode):
         assert (tmp_path / mode / name).is_file()
 
 
+def test_train_amp_on_the_cpu_learns_in_bfloat16_and_records_it(tiny_set, tmp_path):
+    _, amp, _ = _run(tiny_set, tmp_path, 'amp', amp=True, epochs=3)
+    _, fp32, _ = _run(tiny_set, tmp_path, 'fp32', epochs=3)
+    history = amp['extra']['history']
+    assert history[-1]['train_loss'] < history[0]['train_loss']
+    assert amp['extra']['train_config']['amp'] is True
+    assert fp32['extra']['train_config']['amp'] is False
+    # the same batches, other arithmetic: autocast did run
+    assert history != fp32['extra']['history']
+
+
 def test_train_auxiliary_keeps_detector_frozen(tiny_set, tmp_path):
     _, init, _ = tiny_set
     _, last, _ = _run(tiny_set, tmp_path, 'aux', mode='auxiliary', epochs=2)
