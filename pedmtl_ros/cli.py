@@ -271,7 +271,8 @@ def cmd_train(args):
                          keep_head=args.keep_head,
                          intent_pool=args.intent_pool, iou_weight=args.iou_loss,
                          cache_dir=args.cache or '')
-    result = train(args.root, args.out, config, init=args.init, resume=args.resume)
+    result = train(args.root, args.out, config, init=args.init, resume=args.resume,
+                   head_from=args.head_from)
     print(f'best validation loss {result["best_val_loss"]:.4f} after {result["epochs_run"]} '
           f'epochs: {result["best"]}')
     return 0
@@ -524,6 +525,9 @@ def build_parser():
     train.add_argument('--keep-head', action='store_true',
                        help="start a fresh head from --init's where the shapes allow (kernels "
                             'centre-cropped or zero-padded) instead of at random')
+    train.add_argument('--head-from',
+                       help="start the ConvLSTM head from this checkpoint's where the shapes "
+                            'allow (a trained head on the --init detector)')
     train.add_argument('--intent-pool', type=int,
                        help='a fresh ConvLSTM head on the tapped map pooled by this factor')
     train.add_argument('--iou-loss', type=float, default=0.0,

@@ -191,7 +191,7 @@ def _plot_curves(path, rows):
     line_plot(path, series, 'epoch', 'loss', 'training curves')
 
 
-def train(root, out_dir, config, init=None, resume=None, log=print):
+def train(root, out_dir, config, init=None, resume=None, log=print, head_from=None):
     """
     Run a training.
 
@@ -202,9 +202,12 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
     :param resume: a run's ``last.safetensors`` to continue with the configuration stored
         in it (``config`` is then ignored)
     :param log: where progress lines go
+    :param head_from: a checkpoint whose ConvLSTM head the head starts from, where the shapes
+        allow (:func:`~pedmtl_ros.model.convlstm.transfer_head`), instead of ``init``'s or a
+        fresh one: a trained head on a new detector
     :returns: ``{'best_val_loss', 'epochs_run', 'best'}`` (the best checkpoint's path)
     :raises InputError: when the dataset lacks clips or annotations for a split
-    :raises ValueError: for ``auxiliary`` without ``init``
+    :raises ValueError: for ``auxiliary`` without ``init``, or ``head_from`` with ``resume``
     """
     # --- setup ---------------------------------------------------------------------------
     rank, world = int(os.environ.get('RANK', 0)), int(os.environ.get('WORLD_SIZE', 1))
@@ -220,6 +223,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
             for key in ('tap_layer', 'lstm_hidden', 'lstm_kernel', 'lstm_input_kernel',
                         'lstm_deep_input_kernel', 'intent_pool')
             if getattr(config, key) is not None}
+    if resume and head_from:
+        raise ValueError('head_from starts a run; a resumed run has its head already')
     if resume:
         loaded = load_checkpoint(resume)
         model = loaded['model']
@@ -244,6 +249,11 @@ def train(root, out_dir, config, init=None, resume=None, log=print):
         raise ValueError('auxiliary training freezes a trained detector: pass --init CK')
     else:
         model = MultitaskNet(preset(config.preset, **{'tap_layer': 18, **head}))
+    if head_from:
+        taken = transfer_head(load_checkpoint(head_from)['model'].intent, model.intent)
+        if rank == 0:
+            log(f'head: {len(taken)} of {len(model.intent.state_dict())} tensors '
+                f'from {head_from}')
     model.to(device)
     if config.mode == 'detector':
         # channels-last: oneDNN's convolutions and max_pool2d skip their layout reorders, and

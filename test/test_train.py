@@ -23,14 +23,14 @@ def tiny_set(tmp_path_factory):
     return root, init, base / 'cache'
 
 
-def _run(tiny_set, tmp_path, name, **overrides):
+def _run(tiny_set, tmp_path, name, head_from=None, **overrides):
     root, init, cache = tiny_set
     values = {'mode': 'detector', 'epochs': 4, 'batch_size': 4, 'lr': 3e-3,
               'steps_per_epoch': 6, 'val_samples': 8, 'cache_dir': str(cache), 'patience': 10}
     values.update(overrides)
     logs = []
     result = train(root, tmp_path / name, TrainConfig(**values), init=str(init),
-                   log=logs.append)
+                   log=logs.append, head_from=head_from)
     return result, load_checkpoint(tmp_path / name / 'last.safetensors'), logs
 
 
@@ -137,6 +137,33 @@ def test_train_keep_head_starts_a_changed_head_from_the_init_head(tiny_set, tmp_
             k = want.shape[-1] // 2
             want = want[..., k:k + 1, k:k + 1]
         torch.testing.assert_close(tensor, want, rtol=0, atol=1e-9, msg=name)
+
+
+def test_train_head_from_starts_the_head_from_another_checkpoint(tiny_set, tmp_path):
+    _, init, _ = tiny_set
+    torch.manual_seed(1)  # another head of the same shape as init's
+    other = tmp_path / 'other.safetensors'
+    save_checkpoint(other, MultitaskNet(tiny_config()), fps=10.0)
+    # a learning rate too small to move the weights: the head is where it started
+    _, last, logs = _run(tiny_set, tmp_path, 'from', head_from=str(other), mode='auxiliary',
+                         epochs=1, lr=1e-12, steps_per_epoch=1)
+    got = last['model'].state_dict()
+    head = load_checkpoint(other)['model'].intent.state_dict()
+    detector = load_checkpoint(init)['model'].detector.state_dict()
+    assert f'head: {len(head)} of {len(head)} tensors from {other}' in logs
+    for name, tensor in head.items():
+        torch.testing.assert_close(got[f'intent.{name}'], tensor, rtol=0, atol=1e-9, msg=name)
+    for name, tensor in detector.items():
+        assert torch.equal(got[f'detector.{name}'], tensor), name
+    assert not torch.equal(got['intent.out.weight'],
+                           load_checkpoint(init)['model'].intent.out.weight)
+
+
+def test_train_head_from_refuses_a_resumed_run(tiny_set, tmp_path):
+    root, init, _ = tiny_set
+    with pytest.raises(ValueError, match='head_from'):
+        train(root, tmp_path / 'r', TrainConfig(mode='auxiliary'), resume=str(init),
+              head_from=str(init), log=lambda _: None)
 
 
 def test_train_targets_drop_hidden_boxes_for_detection_only():
