@@ -203,8 +203,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         in it (``config`` is then ignored)
     :param log: where progress lines go
     :param head_from: a checkpoint whose ConvLSTM head the head starts from, where the shapes
-        allow (:func:`~pedmtl_ros.model.convlstm.transfer_head`), instead of ``init``'s or a
-        fresh one: a trained head on a new detector
+        allow (:func:`~pedmtl_ros.model.convlstm.transfer_head`), instead of ``init``'s
+        (``keep_head``) or a fresh one: a trained head on a new detector
     :returns: ``{'best_val_loss', 'epochs_run', 'best'}`` (the best checkpoint's path)
     :raises InputError: when the dataset lacks clips or annotations for a split
     :raises ValueError: for ``auxiliary`` without ``init``, or ``head_from`` with ``resume``
@@ -225,6 +225,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
             if getattr(config, key) is not None}
     if resume and head_from:
         raise ValueError('head_from starts a run; a resumed run has its head already')
+    head_source = None  # (a trained head the model's head starts from, the file it is in)
     if resume:
         loaded = load_checkpoint(resume)
         model = loaded['model']
@@ -240,20 +241,19 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
             fresh = MultitaskNet(replace(model.config, **changes))
             fresh.detector.load_state_dict(model.detector.state_dict())
             if config.keep_head:
-                taken = transfer_head(model.intent, fresh.intent)
-                if rank == 0:
-                    log(f'head: {len(taken)} of {len(fresh.intent.state_dict())} tensors '
-                        f'from {init}')
+                head_source = (model.intent, init)
             model = fresh
     elif config.mode == 'auxiliary':
         raise ValueError('auxiliary training freezes a trained detector: pass --init CK')
     else:
         model = MultitaskNet(preset(config.preset, **{'tap_layer': 18, **head}))
-    if head_from:
-        taken = transfer_head(load_checkpoint(head_from)['model'].intent, model.intent)
+    if head_from:  # it takes precedence over --keep-head's: one transfer
+        head_source = (load_checkpoint(head_from)['model'].intent, head_from)
+    if head_source is not None:
+        taken = transfer_head(head_source[0], model.intent)
         if rank == 0:
             log(f'head: {len(taken)} of {len(model.intent.state_dict())} tensors '
-                f'from {head_from}')
+                f'from {head_source[1]}')
     model.to(device)
     if config.mode == 'detector':
         # channels-last: oneDNN's convolutions and max_pool2d skip their layout reorders, and
