@@ -268,7 +268,8 @@ def cmd_train(args):
                          lstm_hidden=_widths(args.lstm_hidden), lstm_kernel=args.lstm_kernel,
                          lstm_input_kernel=args.lstm_input_kernel,
                          lstm_deep_input_kernel=args.lstm_deep_input_kernel,
-                         keep_head=args.keep_head,
+                         keep_head=args.keep_head, weight_decay=args.weight_decay,
+                         flip_windows=args.flip_windows,
                          intent_pool=args.intent_pool, iou_weight=args.iou_loss,
                          cache_dir=args.cache or '')
     result = train(args.root, args.out, config, init=args.init, resume=args.resume,
@@ -505,6 +506,8 @@ def build_parser():
     train.add_argument('--epochs', type=int, default=20)
     train.add_argument('--batch', type=int, default=8)
     train.add_argument('--lr', type=float, default=1e-3)
+    train.add_argument('--weight-decay', type=float, default=5e-4,
+                       help="AdamW's decoupled weight decay (5e-4)")
     train.add_argument('--patience', type=int, default=5)
     train.add_argument('--seed', type=int, default=0)
     train.add_argument('--layer', type=int, help='tapped conv layer (default: as --init, or 18)')
@@ -530,6 +533,9 @@ def build_parser():
                             'allow (a trained head on the --init detector)')
     train.add_argument('--intent-pool', type=int,
                        help='a fresh ConvLSTM head on the tapped map pooled by this factor')
+    train.add_argument('--flip-windows', action='store_true',
+                       help='mirror each training window (auxiliary, multitask) with '
+                            'probability 1/2; auxiliary taps twice the frames')
     train.add_argument('--iou-loss', type=float, default=0.0,
                        help="weight of a 1 - GIoU box loss beside Darknet's (0: Darknet's only)")
     train.add_argument('--device', default='cpu')

@@ -53,7 +53,8 @@ class TrainConfig:
     :param epochs: the most epochs
     :param batch_size: samples per step
     :param lr: Adam learning rate
-    :param weight_decay: Adam weight decay
+    :param weight_decay: AdamW's decoupled weight decay (each step shrinks the trained
+        weights by ``lr * weight_decay``)
     :param patience: epochs without validation improvement before stopping
     :param seed: the seed of initialisation, shuffling and augmentation
     :param tap_layer: the conv layer feeding the ConvLSTM (``None``: the init checkpoint's,
@@ -75,6 +76,9 @@ class TrainConfig:
         (:func:`~pedmtl_ros.model.convlstm.transfer_head`) instead of at random
     :param intent_pool: the tapped-map pooling of a fresh head (``None``: as
         ``lstm_hidden``)
+    :param flip_windows: mirror each training window of the ``auxiliary`` and ``multitask``
+        modes, all its frames and their boxes, with probability 1/2 (the ``detector`` mode's
+        frames always are); ``auxiliary`` then taps the mirrored frames too, twice the frames
     :param iou_weight: weight of the region loss's ``1 - GIoU`` box term
         (:class:`~pedmtl_ros.model.loss.RegionLossConfig`; 0: Darknet's loss)
     :param device: ``cpu`` or ``cuda``
@@ -104,6 +108,7 @@ class TrainConfig:
     lstm_deep_input_kernel: int = None
     keep_head: bool = False
     intent_pool: int = None
+    flip_windows: bool = False
     iou_weight: float = 0.0
     device: str = 'cpu'
     amp: bool = False
@@ -125,6 +130,8 @@ class TrainConfig:
             raise ValueError('epochs, batch_size and lr must be positive')
         if not self.iou_weight >= 0:
             raise ValueError(f'iou_weight must be >= 0, got {self.iou_weight}')
+        if not self.weight_decay >= 0:
+            raise ValueError(f'weight_decay must be >= 0, got {self.weight_decay}')
         frame_step(self.fps)
 
 
@@ -165,6 +172,25 @@ def _image(cache, video, frame, flip, gain):
     x = torch.from_numpy(rgb[:, ::-1].copy() if flip else rgb.copy())
     # [H, W, 3] -> [3, H, W]
     return (x.permute(2, 0, 1).float() * (gain / 255.0)).clamp_(0, 1)
+
+
+def tap_keys(samples, step, seq, flip_windows):
+    """
+    List the frames an ``auxiliary`` run taps once: every frame of every window.
+
+    :param samples: ``{split: [(video, last frame, ...), ...]}``, the windows
+    :param step: source frames between a window's frames
+    :param seq: frames per window
+    :param flip_windows: the training windows may be mirrored, so their frames are tapped
+        mirrored as well (validation windows never are)
+    :returns: sorted ``(split, video, frame, mirrored)`` keys, each once
+    """
+    keys = set()
+    for split, windows in samples.items():
+        flips = (False, True) if flip_windows and split == 'train' else (False,)
+        keys.update((split, v, f - k * step, flip) for v, f, *_ in windows
+                    for k in range(seq) for flip in flips)
+    return sorted(keys)
 
 
 def _optimizer_tensors(optimizer):
@@ -296,8 +322,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     # --- tapped features of the frozen trunk, computed once (auxiliary) --------------------
     taps = {}
     if config.mode == 'auxiliary':
-        needed = sorted({(split, v, f - k * step) for split in samples
-                         for v, f, _, _ in samples[split] for k in range(seq)})
+        needed = tap_keys(samples, step, seq, config.flip_windows)
         # the frozen trunk as the optimized engine runs it (batch norm folded, channels-last,
         # packed for oneDNN): 2.3 times as fast here, and within 1e-5 of the training
         # model's, far inside the float16 the taps are kept in (1e-3)
@@ -307,8 +332,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         with torch.no_grad():
             for i in range(0, len(needed), 16):
                 chunk = needed[i:i + 16]
-                x = torch.stack([_image(cache, videos[split][v], f, False, 1.0)
-                                 for split, v, f in chunk]).to(device)
+                x = torch.stack([_image(cache, videos[split][v], f, flip, 1.0)
+                                 for split, v, f, flip in chunk]).to(device)
                 tap, _ = trunk.trunk(x.contiguous(memory_format=torch.channels_last))
                 for key, t in zip(chunk, tap.half().cpu().contiguous()):
                     taps[key] = t
@@ -334,21 +359,24 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                                     [{k: t.to(device) for k, t in tg.items()} for tg in targets],
                                     anchors, box_loss)
                 return parts['total'], {'det': parts['total'].item()}
-            targets = [{k: t.to(device) for k, t in _targets(vids[v], f, False).items()}
-                       for v, f, _, _ in batch]
+            # a window is mirrored whole, or not at all
+            mirror = [bool(fl) and config.flip_windows for fl in flips]
+            targets = [{k: t.to(device) for k, t in _targets(vids[v], f, fl).items()}
+                       for (v, f, _, _), fl in zip(batch, mirror)]
             if config.mode == 'auxiliary':
-                window = torch.stack([torch.stack([taps[(split, v, f - k * step)]
+                window = torch.stack([torch.stack([taps[(split, v, f - k * step, fl)]
                                                    for k in range(seq - 1, -1, -1)])
-                                      for v, f, _, _ in batch]).to(device).float()
+                                      for (v, f, _, _), fl in zip(batch, mirror)])
+                window = window.to(device).float()
                 intent = net(window)
                 loss, _ = intention_loss(intent.float(), targets, anchors)
                 return loss, {'intent': loss.item()}
-            clips = torch.stack([torch.stack([_image(cache, vids[v], f - k * step, False, g)
+            clips = torch.stack([torch.stack([_image(cache, vids[v], f - k * step, fl, g)
                                               for k in range(seq - 1, -1, -1)])
-                                 for (v, f, _, _), g in zip(batch, gains)]).to(device)
-            raw, intent = net(clips)
-            visible = [{k: t.to(device) for k, t in _targets(vids[v], f, False, True).items()}
-                       for v, f, _, _ in batch]
+                                 for (v, f, _, _), fl, g in zip(batch, mirror, gains)])
+            raw, intent = net(clips.to(device))
+            visible = [{k: t.to(device) for k, t in _targets(vids[v], f, fl, True).items()}
+                       for (v, f, _, _), fl in zip(batch, mirror)]
             det = region_loss(raw.float(), visible, anchors, box_loss)['total']
             aux, _ = intention_loss(intent.float(), targets, anchors)
             return det + config.intent_weight * aux, {'det': det.item(), 'intent': aux.item()}

@@ -6,7 +6,7 @@ from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
 from pedmtl_ros.data.frames import VideoTargets
 from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.model.multitask import MultitaskNet
-from pedmtl_ros.train import _targets, learning_rate, train, TrainConfig
+from pedmtl_ros.train import _targets, learning_rate, tap_keys, train, TrainConfig
 import pytest
 import torch
 
@@ -166,6 +166,37 @@ def test_train_head_from_refuses_a_resumed_run(tiny_set, tmp_path):
               head_from=str(init), log=lambda _: None)
 
 
+@pytest.mark.parametrize('mode', ['auxiliary', 'multitask'])
+def test_train_flip_windows_mirrors_training_windows_and_records_it(tiny_set, tmp_path, mode):
+    small = {'epochs': 2, 'batch_size': 2, 'steps_per_epoch': 4, 'val_samples': 4}
+    _, flipped, _ = _run(tiny_set, tmp_path, 'flip', mode=mode, flip_windows=True, **small)
+    _, plain, _ = _run(tiny_set, tmp_path, 'plain', mode=mode, **small)
+    assert flipped['extra']['train_config']['flip_windows'] is True
+    assert plain['extra']['train_config']['flip_windows'] is False
+    # the same seed and batches: mirroring is the one difference, so the first epoch's
+    # training loss differs
+    assert flipped['extra']['history'][0]['train_loss'] != \
+        plain['extra']['history'][0]['train_loss']
+
+
+def test_train_weight_decay_reaches_the_optimizer(tiny_set, tmp_path):
+    _, last, _ = _run(tiny_set, tmp_path, 'decay', epochs=1, steps_per_epoch=1,
+                      weight_decay=0.05)
+    assert [g['weight_decay'] for g in last['extra']['optimizer_groups']] == [0.05]
+    assert last['extra']['train_config']['weight_decay'] == 0.05
+
+
+def test_tap_keys_mirror_only_training_windows():
+    samples = {'train': [(0, 4, 'p', 1), (0, 5, 'p', 1)], 'val': [(1, 2, 'q', 0)]}
+    plain = tap_keys(samples, step=2, seq=2, flip_windows=False)
+    # windows end at frames 4 and 5 (frames 4, 2 and 5, 3), and at 2 (frames 2, 0)
+    assert plain == [('train', 0, 2, False), ('train', 0, 3, False), ('train', 0, 4, False),
+                     ('train', 0, 5, False), ('val', 1, 0, False), ('val', 1, 2, False)]
+    flipped = tap_keys(samples, step=2, seq=2, flip_windows=True)
+    assert [k for k in flipped if not k[3]] == plain
+    assert [k[:3] for k in flipped if k[3]] == [k[:3] for k in plain if k[0] == 'train']
+
+
 def test_train_targets_drop_hidden_boxes_for_detection_only():
     boxes = np.array([[0.1, 0.2, 0.3, 0.6], [0.5, 0.1, 0.9, 0.4]], np.float32)
     video = VideoTargets('set01', 'video_0001', 640, 360, {0: boxes}, {0: np.array([0, 0])},
@@ -198,6 +229,8 @@ def test_train_config_validates():
         TrainConfig(mode='sequential')
     with pytest.raises(ValueError, match='schedule must be one of'):
         TrainConfig(mode='detector', schedule='step')
+    with pytest.raises(ValueError, match='weight_decay must be >= 0'):
+        TrainConfig(mode='detector', weight_decay=-1e-4)
     with pytest.raises(ValueError, match='fps must divide'):
         TrainConfig(mode='detector', fps=7.0)
     with pytest.raises(ValueError, match='iou_weight must be >= 0'):
