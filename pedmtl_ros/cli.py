@@ -269,7 +269,7 @@ def cmd_train(args):
                          lstm_input_kernel=args.lstm_input_kernel,
                          lstm_deep_input_kernel=args.lstm_deep_input_kernel,
                          keep_head=args.keep_head, weight_decay=args.weight_decay,
-                         flip_windows=args.flip_windows,
+                         flip_windows=args.flip_windows, window_stride=args.window_stride,
                          intent_pool=args.intent_pool, iou_weight=args.iou_loss,
                          cache_dir=args.cache or '')
     result = train(args.root, args.out, config, init=args.init, resume=args.resume,
@@ -536,6 +536,9 @@ def build_parser():
     train.add_argument('--flip-windows', action='store_true',
                        help='mirror each training window (auxiliary, multitask) with '
                             'probability 1/2; auxiliary taps twice the frames')
+    train.add_argument('--window-stride', type=int, default=0,
+                       help="samples between a track's training windows (auxiliary, multitask; "
+                            "0: the PIE protocol's 7, which validation keeps)")
     train.add_argument('--iou-loss', type=float, default=0.0,
                        help="weight of a 1 - GIoU box loss beside Darknet's (0: Darknet's only)")
     train.add_argument('--device', default='cpu')

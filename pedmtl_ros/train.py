@@ -79,6 +79,9 @@ class TrainConfig:
     :param flip_windows: mirror each training window of the ``auxiliary`` and ``multitask``
         modes, all its frames and their boxes, with probability 1/2 (the ``detector`` mode's
         frames always are); ``auxiliary`` then taps the mirrored frames too, twice the frames
+    :param window_stride: samples between the starts of a track's training windows
+        (``auxiliary``, ``multitask``; 0: the PIE protocol's 7, as validation keeps): 1 gives
+        about 7 times the windows, each shifted by one sample from the last
     :param iou_weight: weight of the region loss's ``1 - GIoU`` box term
         (:class:`~pedmtl_ros.model.loss.RegionLossConfig`; 0: Darknet's loss)
     :param device: ``cpu`` or ``cuda``
@@ -109,6 +112,7 @@ class TrainConfig:
     keep_head: bool = False
     intent_pool: int = None
     flip_windows: bool = False
+    window_stride: int = 0
     iou_weight: float = 0.0
     device: str = 'cpu'
     amp: bool = False
@@ -130,6 +134,8 @@ class TrainConfig:
             raise ValueError('epochs, batch_size and lr must be positive')
         if not self.iou_weight >= 0:
             raise ValueError(f'iou_weight must be >= 0, got {self.iou_weight}')
+        if self.window_stride < 0:
+            raise ValueError(f'window_stride must be >= 0, got {self.window_stride}')
         if not self.weight_decay >= 0:
             raise ValueError(f'weight_decay must be >= 0, got {self.weight_decay}')
         frame_step(self.fps)
@@ -300,7 +306,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     if config.mode == 'detector':
         samples = {s: detection_samples(videos[s], step) for s in videos}
     else:
-        samples = {s: window_samples(dataset, videos[s], s, step, seq, balance_seed=config.seed)
+        strides = {'train': config.window_stride or None, 'val': None}  # None: the protocol's
+        samples = {s: window_samples(dataset, videos[s], s, step, seq, balance_seed=config.seed,
+                                     stride=strides[s])
                    for s in videos}
     for split in samples:
         if not samples[split]:

@@ -75,3 +75,17 @@ def test_window_samples_follow_protocol_counts(mini):
     assert all(f % 3 == 0 and f - 9 >= 0 for _, f, _, _ in windows)
     frames = detection_samples(targets, 3)
     assert frames and all(f % 3 == 0 for _, f in frames)
+
+
+def test_window_samples_stride_sets_the_window_starts(mini):
+    targets = [video_targets(mini, *sv) for sv in split_videos(mini, 'train')]
+    protocol = window_samples(mini, targets, 'train', step=3, seq_len=4)
+    dense = window_samples(mini, targets, 'train', step=3, seq_len=4, stride=1)
+    tracks = mini.intention_tracks('train')
+    for stride, windows in ((pie.STRIDES['train'], protocol), (1, dense)):
+        want = sum(pie.window_count(len([f for f in t.frames if f % 3 == 0]), stride, 4)
+                   for t in tracks)
+        assert len(windows) == want
+    assert set(protocol) < set(dense)
+    with pytest.raises(ValueError, match='stride must be >= 1'):
+        window_samples(mini, targets, 'train', step=3, seq_len=4, stride=0)

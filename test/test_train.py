@@ -179,6 +179,16 @@ def test_train_flip_windows_mirrors_training_windows_and_records_it(tiny_set, tm
         plain['extra']['history'][0]['train_loss']
 
 
+def test_train_window_stride_samples_other_training_windows(tiny_set, tmp_path):
+    small = {'mode': 'auxiliary', 'epochs': 1, 'batch_size': 2, 'steps_per_epoch': 4}
+    _, dense, _ = _run(tiny_set, tmp_path, 'dense', window_stride=1, **small)
+    _, protocol, _ = _run(tiny_set, tmp_path, 'protocol', **small)
+    assert dense['extra']['train_config']['window_stride'] == 1
+    # other training windows, the same validation windows (the protocol's)
+    assert dense['extra']['history'][0]['train_loss'] != \
+        protocol['extra']['history'][0]['train_loss']
+
+
 def test_train_weight_decay_reaches_the_optimizer(tiny_set, tmp_path):
     _, last, _ = _run(tiny_set, tmp_path, 'decay', epochs=1, steps_per_epoch=1,
                       weight_decay=0.05)
@@ -229,6 +239,8 @@ def test_train_config_validates():
         TrainConfig(mode='sequential')
     with pytest.raises(ValueError, match='schedule must be one of'):
         TrainConfig(mode='detector', schedule='step')
+    with pytest.raises(ValueError, match='window_stride must be >= 0'):
+        TrainConfig(mode='auxiliary', window_stride=-1)
     with pytest.raises(ValueError, match='weight_decay must be >= 0'):
         TrainConfig(mode='detector', weight_decay=-1e-4)
     with pytest.raises(ValueError, match='fps must divide'):

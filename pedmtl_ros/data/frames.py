@@ -201,7 +201,8 @@ def detection_samples(targets, step):
     return [(i, f) for i, t in enumerate(targets) for f in sorted(t.boxes) if f % step == 0]
 
 
-def window_samples(dataset, targets, split, step, seq_len, min_height=0.0, balance_seed=None):
+def window_samples(dataset, targets, split, step, seq_len, min_height=0.0, balance_seed=None,
+                   stride=None):
     """
     List intention windows as in the PIE protocol, at the training frame rate.
 
@@ -218,14 +219,18 @@ def window_samples(dataset, targets, split, step, seq_len, min_height=0.0, balan
     :param seq_len: ``T``
     :param min_height: drop frames whose box is shorter (pixels), as PIE's "> 120 px" rows
     :param balance_seed: balance tracks by label with this seed (train/val), or ``None``
+    :param stride: samples between window starts (``None``: the protocol's for ``split``)
     :returns: ``[(video index, last frame, ped_id, label)]``
+    :raises ValueError: for a stride under 1
     """
+    if stride is not None and stride < 1:
+        raise ValueError(f'stride must be >= 1, got {stride}')
     index = {(t.set_id, t.video_id): i for i, t in enumerate(targets)}
     tracks = [t for t in dataset.intention_tracks(split, min_height)
               if (t.set_id, t.video_id) in index]
     if balance_seed is not None:
         tracks = pie.balance(tracks, balance_seed)
-    stride = pie.STRIDES[split]
+    stride = pie.STRIDES[split] if stride is None else stride
     out = []
     for track in tracks:
         frames = [f for f in track.frames.tolist() if f % step == 0]
