@@ -54,7 +54,7 @@ class TrainConfig:
     :param batch_size: samples per step
     :param lr: Adam learning rate
     :param weight_decay: AdamW's decoupled weight decay (each step shrinks the trained
-        weights by ``lr * weight_decay``)
+        weights by the fraction ``lr * weight_decay``)
     :param patience: epochs without validation improvement before stopping
     :param seed: the seed of initialisation, shuffling and augmentation
     :param tap_layer: the conv layer feeding the ConvLSTM (``None``: the init checkpoint's,
