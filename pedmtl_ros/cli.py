@@ -511,7 +511,8 @@ def build_parser():
     train.add_argument('--patience', type=int, default=5)
     train.add_argument('--seed', type=int, default=0)
     train.add_argument('--layer', type=int, help='tapped conv layer (default: as --init, or 18)')
-    train.add_argument('--steps-per-epoch', type=int, default=0, help='cap (0: all)')
+    train.add_argument('--steps-per-epoch', type=int, default=0,
+                       help='cap (0: all; a cap over one pass gives one pass, and says so)')
     train.add_argument('--val-samples', type=int, default=0, help='cap (0: all)')
     train.add_argument('--schedule', default='constant', choices=('constant', 'cosine'),
                        help='learning rate: constant, or cosine decay to 0 (constant)')

@@ -59,7 +59,8 @@ class TrainConfig:
     :param seed: the seed of initialisation, shuffling and augmentation
     :param tap_layer: the conv layer feeding the ConvLSTM (``None``: the init checkpoint's,
         else 18)
-    :param steps_per_epoch: cap on steps per epoch (0: every sample once)
+    :param steps_per_epoch: cap on steps per epoch (0: every sample once); a cap over one
+        pass gives one pass, and the run logs so
     :param val_samples: cap on validation samples (0: all)
     :param intent_weight: weight of the intention loss in multitask mode
     :param schedule: ``constant`` learning rate, or ``cosine`` decay to 0 over the run's
@@ -412,6 +413,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         batches = [order[i:i + config.batch_size]
                    for i in range(0, len(order), config.batch_size)]
         if config.steps_per_epoch:
+            if epoch == start_epoch and rank == 0 and config.steps_per_epoch > len(batches):
+                log(f'steps_per_epoch {config.steps_per_epoch} is a cap over one pass '
+                    f'({len(batches)} batches): each epoch is one pass')
             batches = batches[:config.steps_per_epoch]
         batches = batches[rank::world]
         model.train()

@@ -42,7 +42,8 @@ def test_train_loss_falls(tiny_set, tmp_path, mode):
     result, last, logs = _run(tiny_set, tmp_path, mode, **overrides)
     history = last['extra']['history']
     assert history[-1]['train_loss'] < history[0]['train_loss']
-    assert result['epochs_run'] == len(history) == len(logs) - 0
+    epoch_lines = [x for x in logs if x.startswith('epoch ')]
+    assert result['epochs_run'] == len(history) == len(epoch_lines)
     for name in ('best.safetensors', 'last.safetensors', 'metrics.csv', 'curves.png',
                  'run.json'):
         assert (tmp_path / mode / name).is_file()
@@ -187,6 +188,16 @@ def test_train_window_stride_samples_other_training_windows(tiny_set, tmp_path):
     # other training windows, the same validation windows (the protocol's)
     assert dense['extra']['history'][0]['train_loss'] != \
         protocol['extra']['history'][0]['train_loss']
+
+
+def test_train_steps_per_epoch_over_one_pass_says_so(tiny_set, tmp_path):
+    _, _, logs = _run(tiny_set, tmp_path, 'cap', mode='auxiliary', epochs=2,
+                      steps_per_epoch=10 ** 6)
+    said = [x for x in logs if x.startswith('steps_per_epoch')]
+    assert len(said) == 1 and 'a cap over one pass' in said[0]
+    _, _, quiet = _run(tiny_set, tmp_path, 'under', mode='auxiliary', epochs=1,
+                       steps_per_epoch=1)
+    assert not [x for x in quiet if x.startswith('steps_per_epoch')]
 
 
 def test_train_weight_decay_reaches_the_optimizer(tiny_set, tmp_path):
