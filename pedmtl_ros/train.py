@@ -406,6 +406,10 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         return total / max(count, 1)
 
     # --- the loop --------------------------------------------------------------------------
+    passes = math.ceil(len(samples['train']) / config.batch_size)  # batches in one pass
+    if rank == 0 and config.steps_per_epoch > passes:
+        log(f'steps_per_epoch {config.steps_per_epoch} is a cap over one pass '
+            f'({passes} batches): each epoch is one pass')
     stale = 0
     for epoch in range(start_epoch, config.epochs):
         epoch_rng = np.random.default_rng([config.seed, epoch])
@@ -413,9 +417,6 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         batches = [order[i:i + config.batch_size]
                    for i in range(0, len(order), config.batch_size)]
         if config.steps_per_epoch:
-            if epoch == start_epoch and rank == 0 and config.steps_per_epoch > len(batches):
-                log(f'steps_per_epoch {config.steps_per_epoch} is a cap over one pass '
-                    f'({len(batches)} batches): each epoch is one pass')
             batches = batches[:config.steps_per_epoch]
         batches = batches[rank::world]
         model.train()
