@@ -49,17 +49,22 @@ class ConvLSTMCell(nn.Module):
             was computed before the input came (``None``: computed here)
         :returns: the new ``(h, c)``
         """
+        n = self.hidden
         if state is None:
             # zero state: the hidden convolution (no bias) adds nothing, and c starts at 0
-            i, f, o, g = x_gates.chunk(4, dim=1)
-            c = torch.sigmoid(i) * torch.tanh(g)
+            gates = x_gates
         else:
             h, c = state
             if h_gates is None:
                 h_gates = self.hidden_conv(h)
-            i, f, o, g = (x_gates + h_gates).chunk(4, dim=1)
-            c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        h = torch.sigmoid(o) * torch.tanh(c)
+            gates = x_gates + h_gates
+        # i, f and o are adjacent: one sigmoid for the three, one tanh for g (each call on
+        # a map this small costs more in dispatch than in arithmetic)
+        ifo = torch.sigmoid(gates[:, :3 * n])  # [N, 3 * hidden, H, W]
+        g = torch.tanh(gates[:, 3 * n:])  # [N, hidden, H, W]
+        i, f, o = ifo[:, :n], ifo[:, n:2 * n], ifo[:, 2 * n:]
+        c = i * g if state is None else torch.addcmul(f * c, i, g)
+        h = o * torch.tanh(c)
         return h, c
 
 
