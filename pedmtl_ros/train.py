@@ -29,7 +29,7 @@ from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
 from pedmtl_ros.config import preset
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import (detection_samples, frame_step, FrameCache, split_videos,
-                                    video_targets, window_samples)
+                                    video_targets, window_frames, window_samples)
 from pedmtl_ros.engine import prepare_detector
 from pedmtl_ros.errors import InputError
 from pedmtl_ros.model.convlstm import transfer_head
@@ -195,8 +195,8 @@ def tap_keys(samples, step, seq, flip_windows):
     keys = set()
     for split, windows in samples.items():
         flips = (False, True) if flip_windows and split == 'train' else (False,)
-        keys.update((split, v, f - k * step, flip) for v, f, *_ in windows
-                    for k in range(seq) for flip in flips)
+        keys.update((split, v, frame, flip) for v, f, *_ in windows
+                    for frame in window_frames(f, step, seq) for flip in flips)
     return sorted(keys)
 
 
@@ -373,15 +373,15 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
             targets = [{k: t.to(device) for k, t in _targets(vids[v], f, fl).items()}
                        for (v, f, _, _), fl in zip(batch, mirror)]
             if config.mode == 'auxiliary':
-                window = torch.stack([torch.stack([taps[(split, v, f - k * step, fl)]
-                                                   for k in range(seq - 1, -1, -1)])
+                window = torch.stack([torch.stack([taps[(split, v, frame, fl)]
+                                                   for frame in window_frames(f, step, seq)])
                                       for (v, f, _, _), fl in zip(batch, mirror)])
                 window = window.to(device).float()
                 intent = net(window)
                 loss, _ = intention_loss(intent.float(), targets, anchors)
                 return loss, {'intent': loss.item()}
-            clips = torch.stack([torch.stack([_image(cache, vids[v], f - k * step, fl, g)
-                                              for k in range(seq - 1, -1, -1)])
+            clips = torch.stack([torch.stack([_image(cache, vids[v], frame, fl, g)
+                                              for frame in window_frames(f, step, seq)])
                                  for (v, f, _, _), fl, g in zip(batch, mirror, gains)])
             raw, intent = net(clips.to(device))
             visible = [{k: t.to(device) for k, t in _targets(vids[v], f, fl, True).items()}

@@ -3,7 +3,7 @@
 import numpy as np
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import (detection_samples, frame_step, FrameCache, split_videos,
-                                    video_targets, window_samples)
+                                    video_targets, window_frames, window_samples)
 from pedmtl_ros.data.synthetic import generate, SynthConfig
 import pytest
 
@@ -75,6 +75,19 @@ def test_window_samples_follow_protocol_counts(mini):
     assert all(f % 3 == 0 and f - 9 >= 0 for _, f, _, _ in windows)
     frames = detection_samples(targets, 3)
     assert frames and all(f % 3 == 0 for _, f in frames)
+
+
+def test_window_frames_are_the_samples_a_window_ends_with(mini):
+    assert window_frames(30, 3, 4) == [21, 24, 27, 30]
+    targets = [video_targets(mini, *sv) for sv in split_videos(mini, 'train')]
+    samples = {(t.set_id, t.video_id, t.ped_id): [f for f in t.frames.tolist() if f % 3 == 0]
+               for t in mini.intention_tracks('train')}
+    windows = window_samples(mini, targets, 'train', step=3, seq_len=4)
+    assert windows
+    for v, last, ped, _ in windows:
+        track = samples[(targets[v].set_id, targets[v].video_id, ped)]
+        end = track.index(last)
+        assert window_frames(last, 3, 4) == track[end - 3:end + 1]
 
 
 def test_window_samples_stride_sets_the_window_starts(mini):

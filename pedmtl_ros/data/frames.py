@@ -201,6 +201,18 @@ def detection_samples(targets, step):
     return [(i, f) for i, t in enumerate(targets) for f in sorted(t.boxes) if f % step == 0]
 
 
+def window_frames(last, step, seq_len):
+    """
+    Give the sampled video frames of the window that ends at a frame, oldest first.
+
+    :param last: the window's last video frame
+    :param step: the frame step
+    :param seq_len: ``T``
+    :returns: ``[last - (T - 1) * step, ..., last - step, last]``
+    """
+    return [last - (seq_len - 1 - k) * step for k in range(seq_len)]
+
+
 def window_samples(dataset, targets, split, step, seq_len, min_height=0.0, balance_seed=None,
                    stride=None):
     """
