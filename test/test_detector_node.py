@@ -7,6 +7,7 @@ import signal
 
 import numpy as np
 from pedmtl_ros.checkpoint import save_checkpoint
+from pedmtl_ros.engine import StreamingEngine
 from pedmtl_ros.ros.conversions import (cloud_to_table, INTENT_FIELDS, make_header, rgb_to_image,
                                         stamp_to_seconds)
 from pedmtl_ros.ros.detector_node import (FASTDDS_DEFAULT_SEGMENT, INPUT_DEPTH,
@@ -296,6 +297,36 @@ def test_detector_node_bad_checkpoint_stops_with_one_line(tmp_path):
         2, [f'detector_node: error: {bad}: truncated: 4 bytes'])
 
 
+def test_detector_node_runs_all_its_torch_work_on_the_worker_thread(checkpoint, monkeypatch):
+    # one OpenMP pool: a second one, from the checkpoint loaded on the executor's thread, made
+    # each frame's trunk about 60% slower (BENCHMARKS.md)
+    import threading
+    import rclpy
+    from pedmtl_ros.ros import detector_node
+    calls = []
+
+    def on_thread(function):
+        def recorded(*args, **kwargs):
+            calls.append((function.__name__, threading.current_thread().name))
+            return function(*args, **kwargs)
+        return recorded
+
+    monkeypatch.setattr(detector_node, 'load_checkpoint',
+                        on_thread(detector_node.load_checkpoint))
+    for name in ('__init__', 'warm_up', 'process'):
+        monkeypatch.setattr(StreamingEngine, name, on_thread(getattr(StreamingEngine, name)))
+    _domain[0] += 1
+    rclpy.init(args=['--ros-args', '-p', f'checkpoint:={checkpoint}'], domain_id=_domain[0])
+    try:
+        node = detector_node.DetectorNode()
+        node.close()
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()
+    assert {name for name, _ in calls} == {'load_checkpoint', '__init__', 'warm_up', 'process'}
+    assert {thread for _, thread in calls} == {'pedmtl-worker'}
+
+
 def test_detector_node_runs_its_detector_in_bf16_when_asked(run):
     _, harness, log = run(precision='bf16')
     stamps = [700.0 + i / FPS for i in range(SEQ + 1)]
@@ -420,7 +451,6 @@ def test_detector_node_decodes_a_large_jpeg_reduced_with_boxes_in_its_pixels(
         tmp_path, checkpoint):
     import cv2
     from pedmtl_ros.checkpoint import load_checkpoint
-    from pedmtl_ros.engine import StreamingEngine
     from pedmtl_ros.ros.conversions import decode_compressed
     from sensor_msgs.msg import CompressedImage
     # 4x the tiny network's 64x96 input: decoded at a quarter, boxes in the 256x384 frame

@@ -216,34 +216,40 @@ class DetectorNode(Node):
 
     def __init__(self):
         """
-        Declare parameters, load the checkpoint, create the engine, QoS and topics.
+        Declare parameters; load the checkpoint and build the engine on the worker; QoS, topics.
 
         :raises PedmtlError: when the checkpoint is missing or incompatible
+        :raises ValueError: for engine parameters that do not go together (``bf16`` without
+            ``optimize``)
         """
         super().__init__('detector_node')
         for name, (default, description, limits) in PARAMETERS.items():
             self.declare_parameter(name, default, _descriptor(name, default, description, limits))
         p = {name: self.get_parameter(name).value for name in PARAMETERS}
         self.params = p
-        loaded = load_checkpoint(p['checkpoint'] or default_checkpoint(), 'cpu')
+        # Every torch call of the node runs on the worker thread: the checkpoint's load, the
+        # engine's preparation, its warm-up (see _work), then the frames. OpenMP keeps a pool
+        # of threads for each thread that runs parallel work. With a second pool (from the
+        # checkpoint loaded here, on the executor's thread) libgomp manages more threads than
+        # there are cores, cuts its barriers' spin-wait from about 3 ms to 100 polls and
+        # sleeps on a futex instead (do_spin, libgomp/config/linux/wait.h): every frame's
+        # trunk was about 60% slower (BENCHMARKS.md). The image subscription comes after the
+        # warm-up: no image is taken, or dropped, while it runs.
+        self._running = True
+        self._warm, self._subscribed = threading.Event(), threading.Event()
+        self._startup = {}  # the worker's loaded checkpoint, or the error that stopped it
+        self._worker = threading.Thread(target=self._work, name='pedmtl-worker', daemon=True)
+        self._worker.start()
+        self._warm.wait()
+        if 'error' in self._startup:
+            raise self._startup['error']
+        loaded = self._startup['loaded']
         self.fps = p['processing_rate'] or loaded['fps']
         if p['processing_rate'] and abs(p['processing_rate'] - loaded['fps']) > 1e-6:
             self.get_logger().warning(
                 f'processing_rate {p["processing_rate"]} differs from the checkpoint\'s '
                 f'training rate {loaded["fps"]}: the intention window changes meaning')
-        self.engine = StreamingEngine(loaded['model'], p['device'], p['conf_threshold'],
-                                      p['nms_threshold'], p['intent_threshold'],
-                                      optimize=p['optimize'],
-                                      lookahead=p['optimize'] and p['lookahead'],
-                                      precision=p['precision'])
         self.add_post_set_parameters_callback(self.on_parameters_set)
-        # the worker warms the engine up first, from its own thread (see _work), and the
-        # image subscription comes after: no image is taken, or dropped, while it does
-        self._running = True
-        self._warm, self._subscribed = threading.Event(), threading.Event()
-        self._worker = threading.Thread(target=self._work, name='pedmtl-worker', daemon=True)
-        self._worker.start()
-        self._warm.wait()
         self.sampler = FrameSampler(self.fps)
         self.tracker = IoUTracker()
         self.camera_info = None
@@ -342,10 +348,26 @@ class DetectorNode(Node):
             self._warned[kind] = now
             self.get_logger().warning(message)
 
+    def _build_engine(self):
+        p = self.params
+        loaded = load_checkpoint(p['checkpoint'] or default_checkpoint(), 'cpu')
+        self.engine = StreamingEngine(loaded['model'], p['device'], p['conf_threshold'],
+                                      p['nms_threshold'], p['intent_threshold'],
+                                      optimize=p['optimize'],
+                                      lookahead=p['optimize'] and p['lookahead'],
+                                      precision=p['precision'])
+        return loaded
+
     def _work(self):
         try:
+            self._startup['loaded'] = self._build_engine()
+        except Exception as exc:  # the node's constructor raises it, on its own thread
+            self._startup['error'] = exc
+            self._warm.set()
+            return
+        try:
             # working memory and kernels now, not at the camera's first frames, and from this
-            # thread: a warm-up run from another one left each frame here about 7 ms slower
+            # thread, the one that runs them (see __init__)
             start = time.monotonic()
             heads = self.engine.warm_up(choose_heads=True, choose_layout=True)
             layout = self.engine.layout_ms
