@@ -14,7 +14,9 @@ from concurrent.futures import ThreadPoolExecutor, wait as futures_wait
 import ctypes
 from dataclasses import dataclass
 import math
+import os
 import statistics
+import threading
 import time
 
 from pedmtl_ros.config import INTENT_CROSSING, INTENT_NOT_CROSSING, INTENT_UNKNOWN
@@ -24,6 +26,7 @@ import torch
 
 COST_RATE = 0.2  # how fast the running means of stage times follow the last frames
 RECHECK_EVERY = 50  # after warm_up(choose_heads=True), every 50th frame runs the other heads
+BACKGROUND_NICE = 19  # the steps ahead's thread: the lowest priority, it yields to every other
 # the detector's arithmetic: float32 (the reference), or bfloat16, which oneDNN runs on the
 # matrix units of CPUs that have them (AMX) and which is not equal to the reference
 PRECISIONS = {'fp32': torch.float32, 'bf16': torch.bfloat16}
@@ -40,6 +43,29 @@ def detector_dtype(precision):
     if precision not in PRECISIONS:
         raise ValueError(f'precision must be one of {sorted(PRECISIONS)}, got {precision!r}')
     return PRECISIONS[precision]
+
+
+def background_thread(threads, nice=BACKGROUND_NICE):
+    """
+    Set up the calling thread for work off the latency path: its intra-op threads and priority.
+
+    The thread of the steps ahead is woken as a frame's result is about to come out. At the
+    default priority the scheduler let it take the core from the thread returning that result:
+    on this project's 2 cores, 50-85% of frames came out of :meth:`StreamingEngine.process`
+    late, by 0.8-4.3 ms at the median (BENCHMARKS.md). At the lowest priority it runs on what
+    the other threads leave idle, which between frames is a core.
+
+    :param threads: its intra-op threads (:func:`torch.set_num_threads`, kept per thread)
+    :param nice: its niceness (Linux gives each thread its own; raising it needs no privilege)
+    :returns: whether the priority was set (``False`` where threads cannot have their own)
+    """
+    torch.set_num_threads(threads)
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, max(nice, os.getpriority(os.PRIO_PROCESS, tid)))
+    except (AttributeError, OSError):
+        return False
+    return True
 
 
 def prepare_detector(detector, dtype, input_shape, device):
@@ -297,10 +323,11 @@ class StreamingEngine:
                                        initargs=(self.head_threads,)) if parallel else None
         # the next window's first T - 1 steps run here, with a head's share of the threads:
         # its small convolutions gain little from more, and the rest stay free for the
-        # middleware and the camera between frames
+        # middleware and the camera between frames; at the lowest priority
+        # (:func:`background_thread`), so they never hold up a frame's result
         self.lookahead = lookahead
         self.ahead_pool = ThreadPoolExecutor(1, thread_name_prefix='pedmtl-ahead',
-                                             initializer=torch.set_num_threads,
+                                             initializer=background_thread,
                                              initargs=(self.head_threads,)) \
             if lookahead else None
         # a frame that comes while those steps still run may run its trunk here, on the other

@@ -1,12 +1,14 @@
 """The streaming engine: ring-buffer order, unknown intention, parallel heads."""
 
 import math
+import os
 import threading
 
 from conftest import randomize_bn, tiny_config
 import numpy as np
 from pedmtl_ros.config import INTENT_UNKNOWN
-from pedmtl_ros.engine import FeatureRing, pin_malloc, StreamingEngine
+from pedmtl_ros.engine import BACKGROUND_NICE, background_thread, FeatureRing, pin_malloc, \
+    StreamingEngine
 from pedmtl_ros.model.multitask import MultitaskNet
 import pytest
 import torch
@@ -542,6 +544,31 @@ def test_engine_head_threads_get_half_the_intra_op_threads(tiny_model):
             assert torch.get_num_threads() == 4  # the caller's own count is untouched
     finally:
         torch.set_num_threads(before)
+
+
+def _niceness():
+    return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+
+@pytest.mark.skipif(not hasattr(os, 'setpriority'), reason='no per-thread priorities here')
+def test_background_thread_lowers_only_its_own_priority(tiny_model):
+    before, mine = torch.get_num_threads(), _niceness()
+    seen = {}
+
+    def worker():
+        seen['set'] = background_thread(1, nice=mine + 3)
+        seen['nice'], seen['threads'] = _niceness(), torch.get_num_threads()
+
+    thread = threading.Thread(target=worker)
+    thread.start()
+    thread.join()
+    assert seen == {'set': True, 'nice': min(19, mine + 3), 'threads': 1}
+    assert (_niceness(), torch.get_num_threads()) == (mine, before)  # the caller's untouched
+    with StreamingEngine(tiny_model, optimize=True, lookahead=True) as engine:
+        # the steps ahead run at the lowest priority; the heads and the trunk beside them do not
+        assert engine.ahead_pool.submit(_niceness).result() == max(mine, BACKGROUND_NICE)
+        assert engine.trunk_pool.submit(_niceness).result() == mine
+        assert engine.pool.submit(_niceness).result() == mine
 
 
 def test_pin_malloc_sets_both_thresholds_or_says_it_could_not():
