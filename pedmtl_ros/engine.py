@@ -502,8 +502,11 @@ class StreamingEngine:
 
         The first frames of each thread allocate its working memory and oneDNN's kernels;
         here they do so before the camera's first frame, and the resident set stays flat after.
-        Call it from the thread that will call :meth:`process`: run from another thread it
-        left the frames measurably slower (the trunk about 30% in one measurement).
+        Call it from the thread that will call :meth:`process`, and load the model and build
+        the engine there too: parallel torch work on a second thread gives the process a
+        second OpenMP pool, and libgomp, managing more threads than cores, then throttles its
+        spin-waits. The frames were measurably slower (the trunk about 30% in one
+        measurement, 60% in another, BENCHMARKS.md).
 
         :param choose_heads: with ``lookahead`` and ``parallel``, also time frames with the
             heads in parallel (each on half the threads) and one after the other (each on all
