@@ -15,8 +15,9 @@ for each pedestrian count:
 - **single shot, lookahead**: the optimized engine that runs the next window's first ``T - 1``
   ConvLSTM steps in the background once a frame's result is out (``lookahead``), with its
   heads in parallel or in series as its warm-up chose and its frames recheck
-  (``lookahead_heads``), and its ConvLSTM NCHW or channels-last, the same way
-  (``intent_layout``, for the optimized engine too). Its time is
+  (``lookahead_heads``), and its ConvLSTM cells packed for oneDNN, or where they cannot be,
+  NCHW or channels-last, the same way (``intent_layout``, for the optimized engine too). Its
+  time is
   a frame's latency when the frame arrives after those steps are done (the bench waits for
   them, untimed, before the next variant runs); their own time is the ``ahead`` stage, work
   moved off the latency path, not removed. With frames back to back (``stream_fps``) the
@@ -345,7 +346,7 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             'vgg16_crop_ms': crop_ms, 'stream_fps': throughput,
             'lookahead_heads': dict(heads, parallel=heads['parallel_ms'] <= heads['serial_ms'],
                                     parallel_at_end=lookahead.heads_parallel),
-            'intent_layout': {name: dict(engine.layout_ms, layout=engine.intent_layout)
+            'intent_layout': {name: dict(engine.layout_ms or {}, layout=engine.intent_layout)
                               for name, engine in (('single_shot_optimized', optimized),
                                                    ('single_shot_lookahead', lookahead))},
             # medians over every timed frame; in parallel engines detector and intent overlap
@@ -408,11 +409,13 @@ def format_table(result):
                      f'parallel, {heads["serial_ms"]:.1f} in series)')
     layouts = result.get('intent_layout')
     if layouts:
-        shown = {'nchw': 'NCHW', 'channels_last': 'channels-last'}
+        shown = {'nchw': 'NCHW', 'channels_last': 'channels-last',
+                 'packed': 'packed for oneDNN (no layout to choose)'}
         lines.append('ConvLSTM layout after warm-up (a frame of intention work, NCHW / '
                      'channels-last): ' + ', '.join(
-                         f'{name.replace("single_shot_", "")} {shown[v["layout"]]} '
-                         f'({v["nchw"]:.1f} / {v["channels_last"]:.1f} ms)'
+                         f'{name.replace("single_shot_", "")} {shown[v["layout"]]}' + (
+                             f' ({v["nchw"]:.1f} / {v["channels_last"]:.1f} ms)'
+                             if 'nchw' in v else '')
                          for name, v in layouts.items()))
     return '\n'.join(lines)
 

@@ -258,8 +258,11 @@ class StreamingEngine:
             detector in channels-last memory format (on the CPU its convolutions through
             oneDNN with prepacked weights and the activation fused,
             :func:`~pedmtl_ros.model.darknet.pack_convolutions`; the count in
-            :attr:`packed_layers`) and the ConvLSTM in NCHW (or in the format
-            :meth:`warm_up` times faster), and keep each frame's first-layer ConvLSTM input
+            :attr:`packed_layers`), the ConvLSTM cells' convolutions prepacked the same way
+            (:meth:`~pedmtl_ros.model.convlstm.ConvLSTMHead.pack_convolutions`; the count in
+            :attr:`packed_intent_layers`) or, where they cannot be, the ConvLSTM in NCHW (or
+            in the format :meth:`warm_up` times faster), and keep each frame's first-layer
+            ConvLSTM input
             projection in a second ring so it is computed once instead of ``T`` times
             (outputs equal the reference within 1e-4)
         :param lookahead: with ``optimize``, once a frame's result is out, run the next
@@ -289,7 +292,7 @@ class StreamingEngine:
         self.precision = precision
         self.device = resolve_device(device)
         model = model.to(self.device).eval()
-        self.packed_layers = 0
+        self.packed_layers = self.packed_intent_layers = 0
         if optimize:
             import copy
             model = copy.deepcopy(model)
@@ -300,6 +303,9 @@ class StreamingEngine:
             # channel slices (strided in NHWC) and its ring is NCHW, and a narrow head ran
             # faster NCHW, a wide one channels-last
             model.intent.to(memory_format=torch.contiguous_format)
+            # at batch 1 the cells' small maps would take PyTorch's im2col path (the steps
+            # ahead about 22-35% faster packed, BENCHMARKS.md)
+            self.packed_intent_layers = model.intent.pack_convolutions(model.detector.grid)
         self.optimize = optimize
         self.model = model
         self.detector = model.detector
@@ -346,9 +352,11 @@ class StreamingEngine:
         self.costs = {'trunk': None, 'trunk_beside': None, 'ahead': None,
                       'heads_parallel': None, 'heads_series': None}
         self._choosing = False  # warm_up(choose_heads=True) sets it: heads_parallel adapts
-        # the ConvLSTM's memory format ('nchw' or 'channels_last'), and, once warm_up has
-        # timed them, a frame's intention work each way (ms)
-        self.intent_layout = 'nchw' if optimize else None
+        # the ConvLSTM's memory format ('nchw' or 'channels_last'; 'packed' when its cells'
+        # convolutions are, which give channels-last maps either way and leave nothing to
+        # choose), and, once warm_up has timed them, a frame's intention work each way (ms)
+        self.intent_layout = None if not optimize else (
+            'packed' if self.packed_intent_layers else 'nchw')
         self.layout_ms = None
         self._since_other = 0  # frames since the heads last ran the way not chosen
 
@@ -520,12 +528,13 @@ class StreamingEngine:
             ``lookahead``, the steps ahead and the frame's own step) with the ConvLSTM NCHW
             and channels-last, alternately, ``rounds`` times each, and keep the faster
             (:attr:`intent_layout`, the medians in :attr:`layout_ms`). The outputs are the
-            same either way, within float rounding
+            same either way, within float rounding. With the cells' convolutions packed
+            there is nothing to choose, and nothing is timed
         :returns: ``{'parallel_ms', 'serial_ms'}``, the medians of the heads' time (the
             ``heads`` stage: the detector's rest and the intention, with their hand-offs),
             when heads were chosen, else ``None``
         """
-        if choose_layout and self.optimize:
+        if choose_layout and self.optimize and not self.packed_intent_layers:
             self._drop_ahead()  # no steps of an earlier frame may run while the format changes
             self._choose_layout(rounds)
         height, width = self.detector.input_size

@@ -47,14 +47,17 @@ def test_bench_measures_every_variant(tmp_path):
     # both optimized engines timed their ConvLSTM each way and kept the faster
     layouts = result['intent_layout']
     assert layouts.keys() == {'single_shot_optimized', 'single_shot_lookahead'}
+    packed = torch.backends.mkldnn.is_available()  # the cells packed: no layout to choose
     for chosen in layouts.values():
-        assert chosen['layout'] == min(('nchw', 'channels_last'), key=chosen.get)
-    shown = {'nchw': 'NCHW', 'channels_last': 'channels-last'}
+        assert chosen == {'layout': 'packed'} if packed else (
+            chosen['layout'] == min(('nchw', 'channels_last'), key=chosen.get))
+    shown = {'nchw': 'NCHW', 'channels_last': 'channels-last',
+             'packed': 'packed for oneDNN (no layout to choose)'}
     assert table.splitlines()[-1] == (
         'ConvLSTM layout after warm-up (a frame of intention work, NCHW / channels-last): '
-        + ', '.join(f'{name} {shown[layouts[f"single_shot_{name}"]["layout"]]} '
-                    f'({layouts[f"single_shot_{name}"]["nchw"]:.1f} / '
-                    f'{layouts[f"single_shot_{name}"]["channels_last"]:.1f} ms)'
+        + ', '.join(f'{name} {shown[layouts[f"single_shot_{name}"]["layout"]]}' + (
+                    '' if packed else f' ({layouts[f"single_shot_{name}"]["nchw"]:.1f} / '
+                    f'{layouts[f"single_shot_{name}"]["channels_last"]:.1f} ms)')
                     for name in ('optimized', 'lookahead')))
     assert table.splitlines()[-2] == (
         f'lookahead heads {"in parallel" if heads["parallel"] else "in series"} after warm-up '

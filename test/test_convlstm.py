@@ -75,6 +75,31 @@ def test_convlstm_head_pool_runs_on_pooled_map_and_repeats_logits():
     assert pooled.input_gates(seq[:, 0]).shape == (2, 16, 2, 3)
 
 
+@pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason='needs oneDNN')
+@pytest.mark.parametrize('pool', [1, 2])
+def test_convlstm_head_packed_convolutions_keep_the_logits(pool):
+    from pedmtl_ros.model.onednn import PackedConv2d
+    head = ConvLSTMHead(6, hidden=(4, 5, 3), kernel=3, pool=pool).eval()
+    seq = torch.randn(1, 4, 6, 6, 8)
+    with torch.inference_mode():
+        want = head(seq)
+        assert head.pack_convolutions((6, 8)) == 2 * len(head.cells)
+        got = head(seq)
+    assert all(isinstance(getattr(cell, name), PackedConv2d) for cell in head.cells
+               for name in ('input_conv', 'hidden_conv'))
+    assert isinstance(head.out, torch.nn.Conv2d)  # the readout stays
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert head.pack_convolutions((6, 8)) == 0  # packed already
+
+
+def test_convlstm_head_packs_nothing_without_onednn_or_float32():
+    head = _head()
+    with torch.backends.mkldnn.flags(enabled=False):
+        assert head.pack_convolutions((3, 4)) == 0
+    assert head.double().pack_convolutions((3, 4)) == 0
+    assert all(isinstance(cell.input_conv, torch.nn.Conv2d) for cell in head.cells)
+
+
 def test_convlstm_head_rejects_pool_below_one():
     with pytest.raises(ValueError, match='pool'):
         ConvLSTMHead(6, hidden=(4,), pool=0)

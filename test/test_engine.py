@@ -198,18 +198,21 @@ def test_engine_optimized_path_equals_reference(tiny_model, overrides):
                 assert max(abs(got[c] - want[c]) for c in want) < 1e-4, index
     assert all(layer.bn is None for layer in fast.model.modules()
                if hasattr(layer, 'bn'))
-    # the detector in NHWC, its convolutions packed for oneDNN where it is there; the
-    # ConvLSTM, whose gates are channel slices, in NCHW
+    # the detector in NHWC and the ConvLSTM cells, their convolutions packed for oneDNN where
+    # it is there; the ConvLSTM, whose gates are channel slices, in NCHW
     convs = {part: [m.weight for m in getattr(fast.model, part).modules()
                     if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1)]
              for part in ('detector', 'intent')}
+    cells = fast.model.intent.cells
     if torch.backends.mkldnn.is_available():
         assert fast.packed_layers == len(fast.detector.net.conv_layers)
-        assert not convs['detector']
+        assert fast.packed_intent_layers == 2 * len(cells)
+        assert not convs['detector'] and not convs['intent']
     else:
-        assert fast.packed_layers == 0 and convs['detector']
+        assert fast.packed_layers == fast.packed_intent_layers == 0 and convs['detector']
+        assert convs['intent'] and all(w.is_contiguous() for w in convs['intent'])
     assert all(w.is_contiguous(memory_format=torch.channels_last) for w in convs['detector'])
-    assert convs['intent'] and all(w.is_contiguous() for w in convs['intent'])
+    assert isinstance(fast.model.intent.out, torch.nn.Conv2d)  # the readout stays unpacked
     assert any(getattr(layer, 'bn', None) is not None for layer in tiny_model.modules())
 
 
@@ -467,8 +470,9 @@ def test_engine_warm_up_chooses_the_faster_layout_and_keeps_the_outputs(
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
               'optimize': True, 'lookahead': lookahead}
     frames = _frames(tiny_model.config.seq_len + 1)
-    with StreamingEngine(tiny_model, **kwargs) as plain, \
-            StreamingEngine(tiny_model, **kwargs) as chosen:
+    with torch.backends.mkldnn.flags(enabled=False):  # unpacked cells have a layout to choose
+        plain, chosen = (StreamingEngine(tiny_model, **kwargs) for _ in range(2))
+    with plain, chosen:
         assert plain.intent_layout == 'nchw' and plain.layout_ms is None
         # channels-last made slow: timed, it loses
         step = type(chosen.model.intent.cells[0]).step
@@ -495,6 +499,15 @@ def test_engine_warm_up_chooses_the_faster_layout_and_keeps_the_outputs(
             assert all(w.is_contiguous(memory_format=torch.channels_last) == (
                 layout == 'channels_last') for w in weights)
             _same_intention_after_reset(plain, chosen, frames)
+
+
+@pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason='needs oneDNN')
+def test_engine_with_packed_cells_has_no_layout_to_choose(tiny_model):
+    with StreamingEngine(tiny_model, optimize=True, lookahead=True) as engine:
+        assert engine.intent_layout == 'packed'
+        assert engine.packed_intent_layers == 2 * len(engine.model.intent.cells)
+        engine.warm_up(rounds=1, choose_layout=True)
+        assert engine.layout_ms is None and engine.intent_layout == 'packed'
 
 
 def test_engine_heads_choice_is_rechecked_and_heals(tiny_model, monkeypatch):

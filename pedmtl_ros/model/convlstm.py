@@ -10,6 +10,7 @@ each logit back over the ``pool x pool`` cells it covers, so a fine detection gr
 can keep the recurrence at the coarse cost (stride 32).
 """
 
+from pedmtl_ros.model.onednn import can_pack, PackedConv2d
 import torch
 from torch import nn
 from torch.nn import functional
@@ -161,6 +162,31 @@ class ConvLSTMHead(nn.Module):
         """
         return [None if state is None else cell.hidden_conv(state[0])
                 for cell, state in zip(self.cells, states)]
+
+    def pack_convolutions(self, size):
+        """
+        Replace the cells' input and hidden convolutions with oneDNN-packed ones, in place.
+
+        For CPU inference at batch 1: the cells' small maps otherwise take PyTorch's im2col
+        path (:mod:`~pedmtl_ros.model.onednn`). The readout, a 1x1 convolution to a few
+        logits, stays as it is: it ran faster unpacked. Where oneDNN is missing or switched
+        off, or the weights are not float32 or bfloat16 on the CPU, nothing changes.
+
+        :param size: ``(H, W)`` of the tapped maps the head will see (before its pooling)
+        :returns: the number of convolutions packed
+        """
+        weight = self.out.weight
+        if not can_pack(weight.device, weight.dtype):
+            return 0
+        height, width = (side // self.pool for side in size)
+        packed = 0
+        for cell in self.cells:
+            for name in ('input_conv', 'hidden_conv'):
+                conv = getattr(cell, name)
+                if isinstance(conv, nn.Conv2d):
+                    setattr(cell, name, PackedConv2d(conv, (1, conv.in_channels, height, width)))
+                    packed += 1
+        return packed
 
     def readout(self, states):
         """

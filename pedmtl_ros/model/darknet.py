@@ -11,6 +11,7 @@ relative to the current layer; ``reorg`` indexed exactly as ``reorg_cpu`` (forwa
 import math
 
 from pedmtl_ros.errors import ConfigError
+from pedmtl_ros.model.onednn import can_pack, PackedConv2d
 import torch
 from torch import nn
 import torch.nn.functional as F
@@ -164,22 +165,18 @@ def fuse_batchnorm(module):
     return fused
 
 
-PACKED_DTYPES = (torch.float32, torch.bfloat16)
 # oneDNN's names of the activations it can run as a convolution's post-op
 _POST_OPS = {nn.LeakyReLU: 'leaky_relu', nn.Identity: 'none', nn.ReLU: 'relu',
              nn.Sigmoid: 'sigmoid'}
 
 
-class PackedConvLayer(nn.Module):
+class PackedConvLayer(PackedConv2d):
     """
     A batch-norm-folded :class:`ConvLayer` for CPU inference through oneDNN.
 
     The weights are reordered once, into the blocked format oneDNN picks for the input size
     given, instead of on every call, and the activation runs as the convolution's post-op
-    instead of as a second pass over the output. The output is that of the layer it replaces
-    (within float rounding), channels-last, for an input of any size. Inference only: the
-    packed weights are not parameters (they neither train nor save), and a module holding
-    them cannot be deep-copied.
+    instead of as a second pass over the output (:class:`~pedmtl_ros.model.onednn.PackedConv2d`).
     """
 
     def __init__(self, layer, input_shape):
@@ -191,44 +188,14 @@ class PackedConvLayer(nn.Module):
         :param input_shape: ``[N, C_in, H, W]`` of the inputs it will see
         :raises ValueError: for a layer with batch norm, another activation, dtype or device
         """
-        super().__init__()
-        conv = layer.conv
         if layer.bn is not None:
             raise ValueError('PackedConvLayer needs the batch norm folded first '
                              '(fuse_batchnorm)')
         post_op = _POST_OPS.get(type(layer.act))
         if post_op is None:
             raise ValueError(f'PackedConvLayer cannot fuse activation {type(layer.act).__name__}')
-        if conv.weight.device.type != 'cpu' or conv.weight.dtype not in PACKED_DTYPES:
-            raise ValueError(f'PackedConvLayer packs float32 or bfloat16 CPU weights, got '
-                             f'{conv.weight.dtype} on {conv.weight.device}')
-        self.args = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
-        self.post_op = post_op
-        self.scalars = [layer.act.negative_slope] if post_op == 'leaky_relu' else []
-        self.shape = (conv.out_channels, conv.in_channels // conv.groups) + conv.kernel_size
-        with torch.no_grad():
-            self.weight = torch.ops.mkldnn._reorder_convolution_weight(
-                conv.weight.detach(), *self.args, list(input_shape))  # opaque oneDNN tensor
-        self.bias = None if conv.bias is None else conv.bias.detach().clone()
-
-    def extra_repr(self):
-        """
-        Describe the layer.
-
-        :returns: the weight shape, stride, padding and post-op
-        """
-        return (f'weight={list(self.shape)}, stride={self.args[1]}, padding={self.args[0]}, '
-                f'post_op={self.post_op}')
-
-    def forward(self, x):
-        """
-        Apply the layer.
-
-        :param x: ``[N, C_in, H, W]``, of the weights' dtype
-        :returns: ``[N, filters, H', W']``, channels-last
-        """
-        pointwise = torch.ops.mkldnn._convolution_pointwise
-        return pointwise(x, self.weight, self.bias, *self.args, self.post_op, self.scalars, '')
+        scalars = [layer.act.negative_slope] if post_op == 'leaky_relu' else []
+        super().__init__(layer.conv, input_shape, post_op, scalars)
 
 
 def pack_convolutions(net, images):
@@ -243,11 +210,7 @@ def pack_convolutions(net, images):
     :param images: ``[N, channels, height, width]``, the size inference will use
     :returns: the number of layers packed
     """
-    mkldnn = torch.backends.mkldnn
-    if not (mkldnn.is_available() and mkldnn.enabled and images.device.type == 'cpu' and
-            images.dtype in PACKED_DTYPES and
-            hasattr(torch.ops.mkldnn, '_convolution_pointwise') and
-            hasattr(torch.ops.mkldnn, '_reorder_convolution_weight')):
+    if not can_pack(images.device, images.dtype):
         return 0
     shapes = {}
     hooks = [layer.register_forward_pre_hook(

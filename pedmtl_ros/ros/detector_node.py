@@ -371,8 +371,9 @@ class DetectorNode(Node):
             start = time.monotonic()
             heads = self.engine.warm_up(choose_heads=True, choose_layout=True)
             layout = self.engine.layout_ms
-            packed = self.engine.packed_layers
+            packed, cells = self.engine.packed_layers, self.engine.packed_intent_layers
             chosen = f'; {packed} detector convolutions prepacked for oneDNN' if packed else ''
+            chosen += f', and {cells} of the ConvLSTM cells' if cells else ''
             chosen += f'; detector in {self.engine.precision}'
             chosen += '' if layout is None else (
                 f'; ConvLSTM {self.engine.intent_layout.replace("_", "-")} (intention '
