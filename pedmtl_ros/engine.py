@@ -262,9 +262,8 @@ class StreamingEngine:
             (:meth:`~pedmtl_ros.model.convlstm.ConvLSTMHead.pack_convolutions`; the count in
             :attr:`packed_intent_layers`) or, where they cannot be, the ConvLSTM in NCHW (or
             in the format :meth:`warm_up` times faster), and keep each frame's first-layer
-            ConvLSTM input
-            projection in a second ring so it is computed once instead of ``T`` times
-            (outputs equal the reference within 1e-4)
+            ConvLSTM input projection in a second ring so it is computed once instead of
+            ``T`` times (outputs equal the reference within 1e-4)
         :param lookahead: with ``optimize``, once a frame's result is out, run the next
             window's first ``T - 1`` ConvLSTM steps (its frames are all in) in a background
             thread, so the next frame waits for one step instead of ``T``. The arithmetic is
@@ -303,8 +302,8 @@ class StreamingEngine:
             # channel slices (strided in NHWC) and its ring is NCHW, and a narrow head ran
             # faster NCHW, a wide one channels-last
             model.intent.to(memory_format=torch.contiguous_format)
-            # at batch 1 the cells' small maps would take PyTorch's im2col path (the steps
-            # ahead about 22-35% faster packed, BENCHMARKS.md)
+            # at batch 1 the cells' small maps would take PyTorch's im2col path (packed, the
+            # steps ahead ran 25-30% faster, BENCHMARKS.md)
             self.packed_intent_layers = model.intent.pack_convolutions(model.detector.grid)
         self.optimize = optimize
         self.model = model
