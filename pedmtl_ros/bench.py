@@ -21,7 +21,7 @@ for each pedestrian count:
   a frame's latency when the frame arrives after those steps are done (the bench waits for
   them, untimed, before the next variant runs); their own time is the ``ahead`` stage, work
   moved off the latency path, not removed. With frames back to back (``stream_fps``) the
-  next frame's trunk runs beside those steps, on the other share of the threads;
+  next frame's trunk runs beside those steps, on a thread of its own;
 - **sequential**: the detector, then per pedestrian a VGG16 crop encoding and the ConvLSTM and
   box LSTM over its cached window (per-track caches, as a streaming port would keep).
 

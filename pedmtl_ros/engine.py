@@ -250,8 +250,8 @@ class StreamingEngine:
         :param conf_threshold: minimum detection score
         :param nms_threshold: NMS IoU threshold
         :param intent_threshold: ``p_cross`` at or above which intent is "crossing"
-        :param parallel: run the two heads in parallel threads, each with half the intra-op
-            threads (``False``: one after the other, each with all of them); kept in
+        :param parallel: run the two heads in parallel threads, each on one intra-op thread
+            (``False``: one after the other, on the caller's threads); kept in
             :attr:`heads_parallel`, which :meth:`warm_up` may change
         :param max_detections: the most detections kept per frame
         :param optimize: run a copy of the model with batch norm folded into the convs, the
@@ -269,7 +269,7 @@ class StreamingEngine:
             thread, so the next frame waits for one step instead of ``T``. The arithmetic is
             the same; the work moves between frames, off the latency path, when there is idle
             time between them (at the weights' frame rate). A frame that comes while those
-            steps have longer to run than its trunk would lose on half the threads runs its
+            steps have longer to run than its trunk would lose on one thread runs its
             trunk beside them, in a thread of its own, and only its intention step waits for
             them
         :param precision: with ``optimize``, the detector's arithmetic: ``fp32`` (the
@@ -319,15 +319,20 @@ class StreamingEngine:
             size // model.intent.pool for size in self.detector.grid)
         self.gates = FeatureRing(model.config.seq_len, gate_shape, self.device) \
             if optimize else None
-        # each head thread gets half the intra-op threads (OpenMP keeps the count per
-        # thread), so the two heads share the cores instead of oversubscribing them
-        self.head_threads = max(1, torch.get_num_threads() // 2)
+        # Every helper thread below runs its torch work on one intra-op thread (OpenMP keeps
+        # the count per thread). A helper with more would open a second OpenMP team, and
+        # libgomp, managing more threads than cores, then throttles the spin-waits of every
+        # team, the caller's too: with the steps ahead on two threads, the trunk took 16.2-17.1
+        # ms a frame against 9.2-9.6 (BENCHMARKS.md). On 2 cores that is half the threads,
+        # as before; on more, a helper is slower than it could be, and the engine's timings
+        # (heads in series or in parallel, the trunk beside the steps or after them) see it.
+        self.head_threads = 1
         self.heads_parallel = parallel  # warm_up(choose_heads=True) may change it
         self.pool = ThreadPoolExecutor(2, thread_name_prefix='pedmtl-head',
                                        initializer=torch.set_num_threads,
                                        initargs=(self.head_threads,)) if parallel else None
-        # the next window's first T - 1 steps run here, with a head's share of the threads:
-        # its small convolutions gain little from more, and the rest stay free for the
+        # the next window's first T - 1 steps run here, on one thread: their small
+        # convolutions gained little from two, and the rest stay free for the
         # middleware and the camera between frames; at the lowest priority
         # (:func:`background_thread`), so they never hold up a frame's result
         self.lookahead = lookahead
@@ -335,8 +340,8 @@ class StreamingEngine:
                                              initializer=background_thread,
                                              initargs=(self.head_threads,)) \
             if lookahead else None
-        # a frame that comes while those steps still run may run its trunk here, on the other
-        # share of the threads, beside them (one thread of its own, so that one heap arena
+        # a frame that comes while those steps still run may run its trunk here, on another
+        # thread, beside them (one thread of its own, so that one heap arena
         # grows to the trunk's working memory, once, in warm_up)
         self.trunk_pool = ThreadPoolExecutor(1, thread_name_prefix='pedmtl-trunk',
                                              initializer=torch.set_num_threads,
@@ -457,8 +462,8 @@ class StreamingEngine:
         self.costs[name] = seconds if mean is None else mean + COST_RATE * (seconds - mean)
 
     def _trunk_beside_pays(self):
-        # beside the steps, the trunk has half the threads: that costs about its own time
-        # again, until measured. It pays when the steps have longer than that still to run
+        # beside the steps, the trunk has one thread: on 2 cores that costs about its own
+        # time again, until measured. It pays when the steps have longer than that still to run
         if self.trunk_pool is None or None in (self.costs['trunk'], self.costs['ahead']):
             return False
         trunk, beside = self.costs['trunk'], self.costs['trunk_beside']
@@ -516,8 +521,8 @@ class StreamingEngine:
         measurement, 60% in another, BENCHMARKS.md).
 
         :param choose_heads: with ``lookahead`` and ``parallel``, also time frames with the
-            heads in parallel (each on half the threads) and one after the other (each on all
-            of them), alternately, and keep the faster (:attr:`heads_parallel`). With the
+            heads in parallel (each on one thread) and one after the other (on all of
+            them), alternately, and keep the faster (:attr:`heads_parallel`). With the
             steps ahead done, a frame's intention is one step: where the detector's rest is
             much longer, it runs faster on all the threads than beside that step. The choice
             stays open: later frames keep a running mean of the heads' time the chosen way,
@@ -597,9 +602,8 @@ class StreamingEngine:
         if self._ahead is not None and not self._ahead.done():
             beside = self._trunk_beside_pays()
             if beside:
-                # the steps ahead run on a head's share of the threads: the trunk takes the
-                # other share beside them, and the intention stage waits for them before its
-                # one step
+                # the steps ahead run on one thread: the trunk takes another beside them,
+                # and the intention stage waits for them before its one step
                 trunk = self.trunk_pool.submit(self._trunk, image, timings)
                 tap, cache, ready, window = trunk.result()
             else:

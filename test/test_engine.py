@@ -547,13 +547,16 @@ def test_engine_heads_choice_is_rechecked_and_heals(tiny_model, monkeypatch):
         assert len(ways) == 12 and True in ways[4:] and False in ways[4:]
 
 
-def test_engine_head_threads_get_half_the_intra_op_threads(tiny_model):
+def test_engine_helper_threads_run_on_one_intra_op_thread(tiny_model):
+    # one OpenMP team in the process, the caller's: a second throttles them all (BENCHMARKS.md)
     before = torch.get_num_threads()
     torch.set_num_threads(4)
     try:
-        with StreamingEngine(tiny_model) as engine:
-            inside = {engine.pool.submit(torch.get_num_threads).result() for _ in range(8)}
-            assert engine.head_threads == 2 and inside == {2}
+        with StreamingEngine(tiny_model, optimize=True, lookahead=True) as engine:
+            inside = {pool.submit(torch.get_num_threads).result()
+                      for pool in (engine.pool, engine.ahead_pool, engine.trunk_pool)
+                      for _ in range(4)}
+            assert engine.head_threads == 1 and inside == {1}
             assert torch.get_num_threads() == 4  # the caller's own count is untouched
     finally:
         torch.set_num_threads(before)
