@@ -18,6 +18,7 @@ import os
 import statistics
 import threading
 import time
+import warnings
 
 from pedmtl_ros.config import INTENT_CROSSING, INTENT_NOT_CROSSING, INTENT_UNKNOWN
 from pedmtl_ros.inference import detections_from_raw, preprocess, resolve_device
@@ -363,6 +364,8 @@ class StreamingEngine:
             'packed' if self.packed_intent_layers else 'nchw')
         self.layout_ms = None
         self._since_other = 0  # frames since the heads last ran the way not chosen
+        # the thread that built the engine: frames run on another are warned about, once
+        self._built_on, self._thread_warned = threading.get_ident(), False
 
     def reset(self):
         """Empty the ring buffer: intention is unknown until it refills."""
@@ -592,7 +595,16 @@ class StreamingEngine:
         :returns: a :class:`FrameResult`
         :raises ValueError: when the image is not ``[H, W, 3]`` uint8, or ``source_size`` is
             not two positive sides
+        :warns RuntimeWarning: once, when it runs on another thread than the one that built
+            the engine (see :meth:`warm_up`)
         """
+        if not self._thread_warned and threading.get_ident() != self._built_on:
+            self._thread_warned = True
+            warnings.warn('StreamingEngine.process runs on another thread than the one that '
+                          'built the engine: torch work on two threads gives OpenMP two thread '
+                          'pools, and each frame may be much slower (load the model and build '
+                          'the engine on the thread that runs the frames)', RuntimeWarning,
+                          stacklevel=2)
         if source_size is None:
             source_size = image.shape[:2]
         elif len(source_size) != 2 or min(source_size) < 1:

@@ -547,6 +547,19 @@ def test_engine_heads_choice_is_rechecked_and_heals(tiny_model, monkeypatch):
         assert len(ways) == 12 and True in ways[4:] and False in ways[4:]
 
 
+def test_engine_warns_once_when_frames_run_on_another_thread(tiny_model, recwarn):
+    frame = _frames(1)[0]
+    with StreamingEngine(tiny_model) as engine:
+        engine.process(frame)  # the thread that built it: no warning
+        assert not [w for w in recwarn if w.category is RuntimeWarning]
+        for _ in range(2):
+            thread = threading.Thread(target=engine.process, args=(frame,))
+            thread.start()
+            thread.join()
+        warned = [str(w.message) for w in recwarn if w.category is RuntimeWarning]
+    assert len(warned) == 1 and 'another thread than the one that built the engine' in warned[0]
+
+
 def test_engine_helper_threads_run_on_one_intra_op_thread(tiny_model):
     # one OpenMP team in the process, the caller's: a second throttles them all (BENCHMARKS.md)
     before = torch.get_num_threads()
