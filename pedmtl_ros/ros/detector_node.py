@@ -239,13 +239,15 @@ class DetectorNode(Node):
         # warm-up: no image is taken, or dropped, while it runs.
         self._running = True
         self._warm, self._subscribed = threading.Event(), threading.Event()
-        self._startup = {}  # the worker's loaded checkpoint, or the error that stopped it
+        self._startup = {}  # the worker's loaded checkpoint (until taken), or its error
         self._worker = threading.Thread(target=self._work, name='pedmtl-worker', daemon=True)
         self._worker.start()
         self._warm.wait()
         if 'error' in self._startup:
             raise self._startup['error']
-        loaded = self._startup['loaded']
+        # taken, not kept: with optimize the engine runs a copy, and the loaded model would
+        # stay resident beside it
+        loaded = self._startup.pop('loaded')
         self.fps = p['processing_rate'] or loaded['fps']
         if p['processing_rate'] and abs(p['processing_rate'] - loaded['fps']) > 1e-6:
             self.get_logger().warning(
