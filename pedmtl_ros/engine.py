@@ -303,6 +303,9 @@ class StreamingEngine:
             # channel slices (strided in NHWC) and its ring is NCHW, and a narrow head ran
             # faster NCHW, a wide one channels-last
             model.intent.to(memory_format=torch.contiguous_format)
+            if self.device.type == 'cpu':
+                # one sigmoid for all four gates, and no tanh: the CPU's tanh is slow
+                model.intent.fold_tanh()
             # at batch 1 the cells' small maps would take PyTorch's im2col path (packed, the
             # steps ahead ran 25-30% faster, BENCHMARKS.md)
             self.packed_intent_layers = model.intent.pack_convolutions(model.detector.grid)

@@ -100,6 +100,46 @@ def test_convlstm_head_packs_nothing_without_onednn_or_float32():
     assert all(isinstance(cell.input_conv, torch.nn.Conv2d) for cell in head.cells)
 
 
+def test_convlstm_cell_fold_tanh_keeps_both_states():
+    torch.manual_seed(3)
+    cell = ConvLSTMCell(2, 3, 3)
+    x = torch.randn(1, 2, 4, 5)
+    state = torch.randn(1, 3, 4, 5), 3 * torch.randn(1, 3, 4, 5)  # c beyond tanh's linear part
+    with torch.inference_mode():
+        want = cell.step(cell.input_conv(x), state), cell.step(cell.input_conv(x), None)
+        cell.fold_tanh()
+        got = cell.step(cell.input_conv(x), state), cell.step(cell.input_conv(x), None)
+    assert cell.tanh_folded
+    for got_state, want_state in zip(got, want):
+        for got_map, want_map in zip(got_state, want_state):
+            torch.testing.assert_close(got_map, want_map, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize('pool', [1, 2])
+def test_convlstm_head_fold_tanh_then_pack_keeps_the_logits(pool):
+    head = ConvLSTMHead(6, hidden=(4, 5, 3), kernel=3, pool=pool).eval()
+    seq = torch.randn(1, 4, 6, 6, 8)
+    with torch.inference_mode():
+        want = head(seq)
+        head.fold_tanh()
+        folded = head(seq)
+        head.pack_convolutions((6, 8))
+        got = head(seq)
+    torch.testing.assert_close(folded, want, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_convlstm_head_fold_tanh_refuses_a_second_fold_and_a_packed_head():
+    head = _head()
+    head.fold_tanh()
+    with pytest.raises(ValueError, match='folded already'):
+        head.fold_tanh()
+    packed = _head()
+    if packed.pack_convolutions((3, 4)):
+        with pytest.raises(ValueError, match='before packing'):
+            packed.fold_tanh()
+
+
 def test_convlstm_head_rejects_pool_below_one():
     with pytest.raises(ValueError, match='pool'):
         ConvLSTMHead(6, hidden=(4,), pool=0)

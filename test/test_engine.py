@@ -213,6 +213,9 @@ def test_engine_optimized_path_equals_reference(tiny_model, overrides):
         assert convs['intent'] and all(w.is_contiguous() for w in convs['intent'])
     assert all(w.is_contiguous(memory_format=torch.channels_last) for w in convs['detector'])
     assert isinstance(fast.model.intent.out, torch.nn.Conv2d)  # the readout stays unpacked
+    # on the CPU each cell's tanh runs as a sigmoid (fold_tanh), the reference's as it is
+    assert all(cell.tanh_folded for cell in cells)
+    assert not any(cell.tanh_folded for cell in ref.model.intent.cells + tiny_model.intent.cells)
     assert any(getattr(layer, 'bn', None) is not None for layer in tiny_model.modules())
 
 

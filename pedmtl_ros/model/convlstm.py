@@ -39,6 +39,36 @@ class ConvLSTMCell(nn.Module):
                                     padding=input_kernel // 2)
         self.hidden_conv = nn.Conv2d(hidden, 4 * hidden, kernel, padding=kernel // 2,
                                      bias=False)
+        self.tanh_folded = False  # fold_tanh() sets it, for inference
+
+    def fold_tanh(self):
+        """
+        Fold a factor of 2 into the cell gate's rows of both convolutions, for CPU inference.
+
+        ``tanh(x) = 2 * sigmoid(2 * x) - 1``, so with the cell gate's pre-activations doubled
+        in the weights, :meth:`step` runs one sigmoid over the whole dense gates map and
+        turns the cell gate's share back into its tanh, and takes ``tanh(c)`` the same way.
+        On the CPU PyTorch's tanh kernel is several times slower than its sigmoid (on a
+        ``[1, 20, 22, 40]`` map 28 against 5 us, on one 100 times larger 2.5 against 0.34 ms),
+        and a sigmoid over a channel slice of a channels-last map is slower than over the
+        whole map (63 against 15 us; BENCHMARKS.md). The outputs are the same within float
+        rounding. Inference only: the doubled weights would train and save as they are.
+
+        :raises ValueError: when the cell is folded already, or its convolutions were packed
+            (fold first)
+        """
+        if self.tanh_folded:
+            raise ValueError('this ConvLSTM cell has its tanh folded already')
+        convs = (self.input_conv, self.hidden_conv)
+        if not all(isinstance(conv, nn.Conv2d) for conv in convs):
+            raise ValueError('fold_tanh needs the plain convolutions: fold before packing')
+        g = slice(3 * self.hidden, 4 * self.hidden)
+        with torch.no_grad():
+            for conv in convs:
+                conv.weight[g] *= 2.0
+                if conv.bias is not None:
+                    conv.bias[g] *= 2.0
+        self.tanh_folded = True
 
     def step(self, x_gates, state, h_gates=None):
         """
@@ -59,6 +89,8 @@ class ConvLSTMCell(nn.Module):
             if h_gates is None:
                 h_gates = self.hidden_conv(h)
             gates = x_gates + h_gates
+        if self.tanh_folded:
+            return self._folded_step(gates, state)
         # i, f and o are adjacent: one sigmoid for the three, one tanh for g (each call on
         # a map this small costs more in dispatch than in arithmetic)
         ifo = torch.sigmoid(gates[:, :3 * n])  # [N, 3 * hidden, H, W]
@@ -66,6 +98,17 @@ class ConvLSTMCell(nn.Module):
         i, f, o = ifo[:, :n], ifo[:, n:2 * n], ifo[:, 2 * n:]
         c = i * g if state is None else torch.addcmul(f * c, i, g)
         h = o * torch.tanh(c)
+        return h, c
+
+    def _folded_step(self, gates, state):
+        # gates: [N, 4 * hidden, H, W], the cell gate's rows doubled (fold_tanh): one
+        # sigmoid over the dense map, then tanh(x) = 2 * sigmoid(2 * x) - 1 twice
+        n = self.hidden
+        s = torch.sigmoid(gates)  # [N, 4 * hidden, H, W]
+        i, f, o = s[:, :n], s[:, n:2 * n], s[:, 2 * n:3 * n]
+        g = s[:, 3 * n:].mul(2.0).sub_(1.0)  # tanh of the cell gate, [N, hidden, H, W]
+        c = i * g if state is None else torch.addcmul(f * state[1], i, g)
+        h = o * torch.sigmoid(c * 2.0).mul_(2.0).sub_(1.0)
         return h, c
 
 
@@ -162,6 +205,18 @@ class ConvLSTMHead(nn.Module):
         """
         return [None if state is None else cell.hidden_conv(state[0])
                 for cell, state in zip(self.cells, states)]
+
+    def fold_tanh(self):
+        """
+        Fold every cell's tanh into its sigmoid (:meth:`ConvLSTMCell.fold_tanh`), in place.
+
+        Every method of the head stays consistent, but :meth:`input_gates` then gives the
+        cell gate's rows doubled. For CPU inference, before :meth:`pack_convolutions`.
+
+        :raises ValueError: when a cell is folded already or packed
+        """
+        for cell in self.cells:
+            cell.fold_tanh()
 
     def pack_convolutions(self, size):
         """
