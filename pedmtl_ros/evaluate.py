@@ -25,8 +25,8 @@ from pedmtl_ros.data.frames import (frame_step, FrameCache, split_videos, video_
                                     window_samples)
 from pedmtl_ros.errors import InputError
 from pedmtl_ros.inference import detections_from_raw
-from pedmtl_ros.metrics import (average_precision, binary_metrics, match_detections,
-                                match_in_height_range, roc_curve)
+from pedmtl_ros.metrics import (APTable, average_precision, binary_metrics,
+                                match_detections, roc_curve)
 from pedmtl_ros.model.box_coding import encode_targets
 from pedmtl_ros.model.multitask import intention_probs
 from pedmtl_ros.progress import Progress
@@ -36,6 +36,9 @@ ROWS = (('all peds', 0.0), ('peds > 120 px', 120.0))
 # pedestrian AP per ground-truth height in source pixels, [low, high): on mini-PIE at 640x360
 # the median visible pedestrian is 26 px tall (PIE's ~80 px at 1920x1080, scaled)
 HEIGHT_BINS = (('< 25 px', 0.0, 25.0), ('25-50 px', 25.0, 50.0), ('>= 50 px', 50.0, math.inf))
+# the IoU thresholds of the pedestrians' AP table: 0.5 is issue #5's bar; 0.3 counts a found but
+# loosely placed box, so the two tell imprecise boxes from missed pedestrians; 0.75 is strict
+AP_IOUS = (0.3, 0.5, 0.75)
 
 
 def parse_layers(text):
@@ -83,7 +86,9 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
         ``map50`` (per class
         and ``mean``; fully occluded pedestrians are ignored boxes, counted in
         ``map50_ignored_boxes``), ``pedestrian_ap50_by_height`` (AP and ground-truth count per
-        :data:`HEIGHT_BINS` range), ``roc`` (all-peds curve), and facts
+        :data:`HEIGHT_BINS` range), ``pedestrian_ap_by_iou`` (AP over all pedestrians and
+        per height range at each :data:`AP_IOUS` threshold, keyed ``'0.3'`` and so on),
+        ``roc`` (all-peds curve), and facts
     :raises InputError: when the split has no clips with annotations
     :raises ValueError: for an unknown precision
     """
@@ -111,7 +116,8 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     det_hits = {c: [] for c in range(num_classes)}
     truth_count = dict.fromkeys(range(num_classes), 0)
     ignored = 0  # fully occluded pedestrians: no detection needed, none punished
-    by_height = {name: ([], [], [0]) for name, _, _ in HEIGHT_BINS}  # scores, hits, truths
+    # the pedestrians' AP at each threshold of AP_IOUS, over all and by height
+    ped_table = APTable(AP_IOUS, HEIGHT_BINS)
     # windows per row: (video, end frame, ped id, label)
     rows = {name: window_samples(dataset, videos, split, step, seq, min_height)
             for name, min_height in ROWS}
@@ -152,16 +158,8 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
                     det_scores[c].extend(scores.tolist())
                     det_hits[c].extend(match_detections(
                         boxes, scores, truth, ignore_boxes=gt_px[of_class & hidden]).tolist())
-                    if c != ped_class:
-                        continue
-                    heights = truth[:, 3] - truth[:, 1]
-                    for name, low, high in HEIGHT_BINS:
-                        bin_scores, bin_hits, bin_truths = by_height[name]
-                        bin_truths[0] += int(((heights >= low) & (heights < high)).sum())
-                        bin_scores.extend(scores.tolist())
-                        bin_hits.extend(match_in_height_range(
-                            boxes, scores, truth, low, high,
-                            ignore_boxes=gt_px[of_class & hidden]).tolist())
+                    if c == ped_class:
+                        ped_table.add(boxes, scores, truth, gt_px[of_class & hidden])
             if bar:
                 bar.update(x.shape[0])
         taps = torch.cat(taps)
@@ -216,8 +214,9 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     result['map50_ignored_boxes'] = ignored
     result['pedestrian_ap50'] = aps[PIE_CLASSES[ped_class]]
     result['pedestrian_ap50_by_height'] = {
-        name: {'ap50': average_precision(bin_scores, bin_hits, truths[0]), 'boxes': truths[0]}
-        for name, (bin_scores, bin_hits, truths) in by_height.items()}
+        name: {'ap50': ped_table.ap(0.5, name), 'boxes': ped_table.boxes[name]}
+        for name, _, _ in HEIGHT_BINS}
+    result['pedestrian_ap_by_iou'] = ped_table.table()
     return result
 
 
@@ -252,6 +251,12 @@ def format_result(result):
         lines.append('pedestrian AP@0.5 by box height: ' + ', '.join(
             f'{name} {m["ap50"]:.3f} ({m["boxes"]} boxes)'
             for name, m in result['pedestrian_ap50_by_height'].items()))
+    if result.get('pedestrian_ap_by_iou'):
+        by_iou = result['pedestrian_ap_by_iou']
+        names = list(next(iter(by_iou.values())))
+        lines.append(f'pedestrian AP by IoU ({" / ".join(names)}): ' + '; '.join(
+            f'{iou} ' + ' / '.join(f'{aps[name]:.3f}' for name in names)
+            for iou, aps in by_iou.items()))
     return '\n'.join(lines)
 
 

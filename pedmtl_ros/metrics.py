@@ -319,3 +319,81 @@ def match_in_height_range(det_boxes, det_scores, gt_boxes, low, high, iou_thresh
                                np.concatenate([extra, gt_boxes[~keep]]))
     matched[(matched == 0) & ~inside(det_boxes)] = -1
     return matched
+
+
+class APTable:
+    """
+    One class's detections, accumulated image by image, for AP at several IoU thresholds.
+
+    Each threshold gets the AP over all ground truth and over each box-height range (as
+    :func:`match_in_height_range`). A lower threshold counts a found but loosely placed box as
+    a hit, so the table tells missed objects from imprecise boxes.
+    """
+
+    def __init__(self, ious=(0.5,), height_bins=()):
+        """
+        Start an empty table.
+
+        :param ious: the IoU thresholds, each in (0, 1]
+        :param height_bins: ``(name, low, high)`` height ranges in pixels
+        :raises ValueError: for no threshold or one outside (0, 1]
+        """
+        if not ious or not all(0.0 < iou <= 1.0 for iou in ious):
+            raise ValueError(f'AP thresholds must lie in (0, 1], got {tuple(ious)}')
+        self.ious = tuple(ious)
+        self.bins = tuple(height_bins)
+        self.scores = {iou: {name: [] for name in self._names()} for iou in self.ious}
+        self.hits = {iou: {name: [] for name in self._names()} for iou in self.ious}
+        self.boxes = dict.fromkeys(self._names(), 0)
+
+    def _names(self):
+        return ('all',) + tuple(name for name, _, _ in self.bins)
+
+    def add(self, det_boxes, det_scores, gt_boxes, ignore_boxes=None):
+        """
+        Add one image's detections and ground truth of the class.
+
+        :param det_boxes: ``[D, 4]`` xyxy pixels
+        :param det_scores: ``[D]``
+        :param gt_boxes: ``[G, 4]`` xyxy pixels
+        :param ignore_boxes: ``[I, 4]`` boxes that neither need a detection nor punish one
+        """
+        det_scores = np.asarray(det_scores, dtype=np.float64).reshape(-1)
+        gt_boxes = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 4)
+        heights = gt_boxes[:, 3] - gt_boxes[:, 1]
+        self.boxes['all'] += len(gt_boxes)
+        for name, low, high in self.bins:
+            self.boxes[name] += int(((heights >= low) & (heights < high)).sum())
+        for iou in self.ious:
+            matched = {'all': match_detections(det_boxes, det_scores, gt_boxes, iou,
+                                               ignore_boxes)}
+            for name, low, high in self.bins:
+                matched[name] = match_in_height_range(det_boxes, det_scores, gt_boxes, low,
+                                                      high, iou, ignore_boxes)
+            for name, hits in matched.items():
+                self.scores[iou][name].extend(det_scores.tolist())
+                self.hits[iou][name].extend(hits.tolist())
+
+    def ap(self, iou, name='all'):
+        """
+        Compute one entry.
+
+        :param iou: one of the table's thresholds
+        :param name: ``all`` or a height range's name
+        :returns: the AP, NaN without ground truth
+        :raises ValueError: for a threshold or range not in the table
+        """
+        if iou not in self.scores or name not in self.boxes:
+            raise ValueError(f'no AP entry for IoU {iou} and {name!r}: the table has IoU '
+                             f'{self.ious} and {self._names()}')
+        return average_precision(self.scores[iou][name], self.hits[iou][name],
+                                 self.boxes[name])
+
+    def table(self):
+        """
+        Compute every entry.
+
+        :returns: ``{f'{iou:g}': {name: AP}}``, ``name`` being ``all`` and each height range
+        """
+        return {f'{iou:g}': {name: self.ap(iou, name) for name in self._names()}
+                for iou in self.ious}

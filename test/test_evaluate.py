@@ -10,7 +10,8 @@ from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import (frame_step, split_videos, video_targets,
                                     window_samples)
 from pedmtl_ros.data.synthetic import generate, SynthConfig
-from pedmtl_ros.evaluate import evaluate, format_result, HEIGHT_BINS, parse_layers
+from pedmtl_ros.evaluate import (AP_IOUS, evaluate, format_result, HEIGHT_BINS,
+                                 parse_layers)
 from pedmtl_ros.metrics import auc
 from pedmtl_ros.model.multitask import MultitaskNet
 import pytest
@@ -67,8 +68,14 @@ def test_evaluate_trivial_baseline_is_positive_rate(setup):
     bins = result['pedestrian_ap50_by_height']
     assert list(bins) == [name for name, _, _ in HEIGHT_BINS]
     assert sum(m['boxes'] for m in bins.values()) == visible > 0
+    # the AP table at 0.5 is the pedestrian AP and the by-height AP again
+    by_iou = result['pedestrian_ap_by_iou']
+    assert list(by_iou) == [f'{iou:g}' for iou in AP_IOUS] and '0.5' in by_iou
+    assert [by_iou['0.5'][name] for name in ['all', *bins]] == pytest.approx(
+        [result['map50']['pedestrian']] + [m['ap50'] for m in bins.values()], nan_ok=True)
     text = format_result(result)
     assert 'always-cross acc' in text and 'AUC' in text
+    assert 'pedestrian AP by IoU (all / < 25 px / 25-50 px / >= 50 px): 0.3 ' in text
     # the intervals resample the row's pedestrians, one label each
     pedestrians = {(v, ped) for v, _, ped, _ in window_samples(
         dataset, videos, 'test', step, result['seq_len'])}

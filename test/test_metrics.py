@@ -3,9 +3,9 @@
 import math
 
 import numpy as np
-from pedmtl_ros.metrics import (auc, average_precision, binary_metrics, bootstrap_ci,
-                                match_detections, match_in_height_range, paired_bootstrap,
-                                roc_curve)
+from pedmtl_ros.metrics import (APTable, auc, average_precision, binary_metrics,
+                                bootstrap_ci, match_detections, match_in_height_range,
+                                paired_bootstrap, roc_curve)
 import pytest
 
 
@@ -88,6 +88,28 @@ def test_match_in_height_range_scores_only_its_own_heights():
     assert match_in_height_range(dets, scores, [small], 0, 50, ignore_boxes=hidden)[2] == -1
     with pytest.raises(ValueError, match='high > low'):
         match_in_height_range(dets, scores, [small], 50, 50)
+
+
+def test_ap_table_tells_loose_boxes_from_misses_by_threshold_and_height():
+    small, tall = [0, 0, 10, 20], [100, 0, 120, 80]  # 20 px and 80 px tall
+    # the small one found at IoU 0.4 (first in rank), the tall one at IoU 0.8
+    dets, scores = [[0, 0, 10, 8], [100, 0, 120, 64]], [0.9, 0.8]
+    table = APTable((0.3, 0.5, 0.75, 0.85), (('small', 0, 50), ('tall', 50, math.inf)))
+    table.add(dets, scores, [small, tall])
+    table.add(np.zeros((0, 4)), [], np.zeros((0, 4)))  # an empty image changes nothing
+    assert table.boxes == {'all': 2, 'small': 1, 'tall': 1}
+    got = table.table()
+    assert got['0.3'] == {'all': 1.0, 'small': 1.0, 'tall': 1.0}
+    # at 0.5 the small box is a false positive ranked above the hit: precision 1/2 at
+    # recall 1/2; in the tall range it is outside the heights and left out
+    assert got['0.5'] == {'all': 0.25, 'small': 0.0, 'tall': 1.0}
+    assert got['0.75'] == got['0.5']
+    assert got['0.85'] == {'all': 0.0, 'small': 0.0, 'tall': 0.0}
+    assert table.ap(0.5, 'tall') == 1.0
+    with pytest.raises(ValueError, match='no AP entry'):
+        table.ap(0.6)
+    with pytest.raises(ValueError, match=r'\(0, 1\]'):
+        APTable((0.0, 0.5))
 
 
 def test_bootstrap_ci_resamples_whole_pedestrians():
