@@ -91,8 +91,9 @@ PARAMETERS = {
                        'the CPU through oneDNN, its weights prepacked once and the leaky ReLU '
                        "fused; the startup log gives the count) and the ConvLSTM cells' "
                        'convolutions prepacked the same way (without oneDNN: the ConvLSTM in '
-                       'the layout warm-up timed faster), and compute the first ConvLSTM '
-                       'projection of each frame once (equal to the reference within 1e-4)',
+                       "the layout warm-up timed faster) with each cell's tanh run as a "
+                       'sigmoid, and compute the first ConvLSTM projection of each frame once '
+                       '(equal to the reference within 1e-4)',
                  None),
     'precision': ('fp32', 'with optimize: the detector arithmetic, fp32 (the reference) or bf16 '
                           '(bfloat16, on the matrix units of CPUs with AMX: about 40% less '
