@@ -45,10 +45,18 @@ def save_checkpoint(path, model, fps, extra=None, tensors=None):
     :param extra: JSON-serialisable training facts (epoch, metrics...) for the metadata
     :param tensors: further named tensors to store (optimiser state...), prefixed ``extra.``
     :returns: the path
-    :raises ValueError: for a non-positive ``fps``
+    :raises ValueError: for a non-positive ``fps``, or a model prepared for inference (the
+        optimized engine's copy: a ConvLSTM with its tanh folded into doubled weights, or
+        packed convolutions, whose weights are not in its state)
     """
     if not fps > 0:
         raise ValueError(f'fps must be positive, got {fps}')
+    from pedmtl_ros.model.onednn import PackedConv2d
+    if any(getattr(m, 'tanh_folded', False) or isinstance(m, PackedConv2d)
+           for m in model.modules()):
+        raise ValueError('this model was prepared for inference (its ConvLSTM tanh folded or '
+                         'its convolutions packed), so its state is not its weights: save '
+                         'the model it was copied from')
     state = {f'model.{k}': v.detach().cpu().contiguous() for k, v in
              model.state_dict().items()}
     for key, value in (tensors or {}).items():

@@ -87,3 +87,15 @@ def test_checkpoint_save_rejects_bad_fps(tmp_path, tiny_model):
     with pytest.raises(ValueError, match='fps'):
         save_checkpoint(tmp_path / 'x.safetensors', tiny_model, fps=0)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_checkpoint_save_refuses_a_model_prepared_for_inference(tmp_path, tiny_model):
+    from pedmtl_ros.engine import StreamingEngine
+    with StreamingEngine(tiny_model, optimize=True) as engine:
+        prepared = engine.model
+    with pytest.raises(ValueError, match='prepared for inference'):
+        save_checkpoint(tmp_path / 'prepared.safetensors', prepared, fps=10.0)
+    assert not (tmp_path / 'prepared.safetensors').exists()
+    tiny_model.intent.fold_tanh()  # folded alone, its doubled weights would load as trained
+    with pytest.raises(ValueError, match='prepared for inference'):
+        save_checkpoint(tmp_path / 'folded.safetensors', tiny_model, fps=10.0)
