@@ -76,13 +76,17 @@ def test_convlstm_head_pool_runs_on_pooled_map_and_repeats_logits():
 
 
 @pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason='needs oneDNN')
+@pytest.mark.parametrize('fold', [False, True])
 @pytest.mark.parametrize('pool', [1, 2])
-def test_convlstm_head_packed_convolutions_keep_the_logits(pool):
+def test_convlstm_head_packed_convolutions_keep_the_logits(pool, fold):
     from pedmtl_ros.model.onednn import PackedConv2d
     head = ConvLSTMHead(6, hidden=(4, 5, 3), kernel=3, pool=pool).eval()
     seq = torch.randn(1, 4, 6, 6, 8)
     with torch.inference_mode():
         want = head(seq)
+        if fold:  # each cell's tanh as a sigmoid first, as the optimized engine runs it
+            head.fold_tanh()
+            torch.testing.assert_close(head(seq), want, atol=1e-5, rtol=1e-5)
         assert head.pack_convolutions((6, 8)) == 2 * len(head.cells)
         got = head(seq)
     assert all(isinstance(getattr(cell, name), PackedConv2d) for cell in head.cells
@@ -113,20 +117,6 @@ def test_convlstm_cell_fold_tanh_keeps_both_states():
     for got_state, want_state in zip(got, want):
         for got_map, want_map in zip(got_state, want_state):
             torch.testing.assert_close(got_map, want_map, atol=1e-6, rtol=1e-5)
-
-
-@pytest.mark.parametrize('pool', [1, 2])
-def test_convlstm_head_fold_tanh_then_pack_keeps_the_logits(pool):
-    head = ConvLSTMHead(6, hidden=(4, 5, 3), kernel=3, pool=pool).eval()
-    seq = torch.randn(1, 4, 6, 6, 8)
-    with torch.inference_mode():
-        want = head(seq)
-        head.fold_tanh()
-        folded = head(seq)
-        head.pack_convolutions((6, 8))
-        got = head(seq)
-    torch.testing.assert_close(folded, want, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
 def test_convlstm_head_fold_tanh_refuses_a_second_fold_and_a_packed_head():
