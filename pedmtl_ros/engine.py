@@ -97,7 +97,8 @@ def prepare_detector(detector, dtype, input_shape, device):
 class FeatureRing:
     """A fixed-capacity ring of feature maps, preallocated on the device."""
 
-    def __init__(self, capacity, shape, device='cpu', dtype=torch.float32):
+    def __init__(self, capacity, shape, device='cpu', dtype=torch.float32,
+                 memory_format=torch.contiguous_format):
         """
         Allocate the buffer.
 
@@ -105,14 +106,29 @@ class FeatureRing:
         :param shape: ``(C, H, W)`` of one feature map
         :param device: where the buffer lives
         :param dtype: its element type
+        :param memory_format: the layout of :attr:`data`, ``[T, C, H, W]``
+            (``torch.channels_last``: each slot ``H x W x C``, as channels-last maps come)
         :raises ValueError: for a capacity below 1
         """
         if capacity < 1:
             raise ValueError(f'capacity must be >= 1, got {capacity}')
         self.capacity = capacity
         self.data = torch.zeros((capacity,) + tuple(shape), device=device, dtype=dtype)
+        self.set_memory_format(memory_format)
         self.count = 0
         self.next = 0
+
+    def set_memory_format(self, memory_format):
+        """
+        Lay the buffer out anew, keeping what it holds.
+
+        Pushes then copy without reordering when the maps come in this layout, and the slots'
+        views (:meth:`latest`, :meth:`newest`, :meth:`ordered`) have it, so that arithmetic
+        between them and other maps of the layout stays on the dense path.
+
+        :param memory_format: ``torch.contiguous_format`` or ``torch.channels_last``
+        """
+        self.data = self.data.contiguous(memory_format=memory_format)
 
     def __len__(self):
         """
@@ -322,7 +338,7 @@ class StreamingEngine:
         gate_shape = (model.intent.cells[0].input_conv.out_channels,) + tuple(
             size // model.intent.pool for size in self.detector.grid)
         self.gates = FeatureRing(model.config.seq_len, gate_shape, self.device) \
-            if optimize else None
+            if optimize else None  # laid out as the ConvLSTM is (_set_layout)
         # Every helper thread below runs its torch work on one intra-op thread (OpenMP keeps
         # the count per thread). A helper with more would open a second OpenMP team, and
         # libgomp, managing more threads than cores, then throttles the spin-waits of every
@@ -363,8 +379,9 @@ class StreamingEngine:
         # the ConvLSTM's memory format ('nchw' or 'channels_last'; 'packed' when its cells'
         # convolutions are, which give channels-last maps either way and leave nothing to
         # choose), and, once warm_up has timed them, a frame's intention work each way (ms)
-        self.intent_layout = None if not optimize else (
-            'packed' if self.packed_intent_layers else 'nchw')
+        self.intent_layout = None
+        if optimize:
+            self._set_layout('packed' if self.packed_intent_layers else 'nchw')
         self.layout_ms = None
         self._since_other = 0  # frames since the heads last ran the way not chosen
         # the thread that built the engine: frames run on another are warned about, once
@@ -478,8 +495,15 @@ class StreamingEngine:
         return left > slower
 
     def _set_layout(self, layout):
-        formats = {'nchw': torch.contiguous_format, 'channels_last': torch.channels_last}
-        self.model.intent.to(memory_format=formats[layout])
+        # the ConvLSTM's and its gates ring's: packed cells give channels-last maps, and with
+        # the ring laid out as they are a push copies without reordering and each step adds
+        # maps of one layout (on a [1, 80, 22, 40] map a mixed-layout add took 30-50 us
+        # against 6-13, a reordering push 32-45 against 7-8)
+        formats = {'nchw': torch.contiguous_format, 'channels_last': torch.channels_last,
+                   'packed': torch.channels_last}
+        if layout != 'packed':
+            self.model.intent.to(memory_format=formats[layout])
+        self.gates.set_memory_format(formats[layout])
         self.intent_layout = layout
 
     def _intent_work(self):

@@ -87,11 +87,11 @@ def test_convlstm_head_packed_convolutions_keep_the_logits(pool, fold):
         if fold:  # each cell's tanh as a sigmoid first, as the optimized engine runs it
             head.fold_tanh()
             torch.testing.assert_close(head(seq), want, atol=1e-5, rtol=1e-5)
-        assert head.pack_convolutions((6, 8)) == 2 * len(head.cells)
+        assert head.pack_convolutions((6, 8)) == 2 * len(head.cells) + 1
         got = head(seq)
     assert all(isinstance(getattr(cell, name), PackedConv2d) for cell in head.cells
                for name in ('input_conv', 'hidden_conv'))
-    assert isinstance(head.out, torch.nn.Conv2d)  # the readout stays
+    assert isinstance(head.out, PackedConv2d)  # the readout too
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
     assert head.pack_convolutions((6, 8)) == 0  # packed already
 

@@ -65,6 +65,24 @@ def test_feature_ring_latest_is_a_view_of_the_newest_slot():
     assert latest.item() == 8.0  # capacity pushes later, the slot is reused
 
 
+def test_feature_ring_keeps_its_layout_and_values_through_pushes_and_relayout():
+    ring = FeatureRing(3, (2, 2, 3), memory_format=torch.channels_last)
+    maps = torch.arange(5 * 12, dtype=torch.float32).view(5, 2, 2, 3)
+    for index, value in enumerate(maps):  # NCHW and channels-last maps alike; wraps
+        if index % 2:
+            value = value[None].contiguous(memory_format=torch.channels_last)[0]
+        ring.push(value)
+    assert ring.data.is_contiguous(memory_format=torch.channels_last)
+    assert not ring.data.is_contiguous()
+    ordered = ring.ordered()
+    assert ordered.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(ordered, maps[2:])
+    assert ring.latest()[None].is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(ring.newest(2), maps[3:])
+    ring.set_memory_format(torch.contiguous_format)
+    assert ring.data.is_contiguous() and torch.equal(ring.ordered(), maps[2:])
+
+
 def _variant(tiny_model, overrides):
     # the tiny model, or one of another config with random batch-norm statistics
     if not overrides:
@@ -206,13 +224,19 @@ def test_engine_optimized_path_equals_reference(tiny_model, overrides):
     cells = fast.model.intent.cells
     if torch.backends.mkldnn.is_available():
         assert fast.packed_layers == len(fast.detector.net.conv_layers)
-        assert fast.packed_intent_layers == 2 * len(cells)
+        assert fast.packed_intent_layers == 2 * len(cells) + 1  # and the readout
         assert not convs['detector'] and not convs['intent']
+        assert not isinstance(fast.model.intent.out, torch.nn.Conv2d)
+        # the gates ring laid out as the packed cells' maps come: channels-last
+        assert fast.intent_layout == 'packed'
+        assert fast.gates.data.is_contiguous(memory_format=torch.channels_last)
+        assert not fast.gates.data.is_contiguous()
     else:
         assert fast.packed_layers == fast.packed_intent_layers == 0 and convs['detector']
         assert convs['intent'] and all(w.is_contiguous() for w in convs['intent'])
+        assert fast.intent_layout == 'nchw' and fast.gates.data.is_contiguous()
+        assert isinstance(fast.model.intent.out, torch.nn.Conv2d)
     assert all(w.is_contiguous(memory_format=torch.channels_last) for w in convs['detector'])
-    assert isinstance(fast.model.intent.out, torch.nn.Conv2d)  # the readout stays unpacked
     # on the CPU each cell's tanh runs as a sigmoid (fold_tanh), the reference's as it is
     assert all(cell.tanh_folded for cell in cells)
     assert not any(cell.tanh_folded for cell in ref.model.intent.cells + tiny_model.intent.cells)
@@ -230,7 +254,11 @@ def test_engine_bf16_detector_stays_within_its_rounding_of_the_reference(tiny_mo
             layer.bias.dtype for layer in half.detector.net.layers
             if isinstance(layer, PackedConvLayer)}
         assert dtypes == {torch.bfloat16}
-        assert {p.dtype for p in half.model.intent.parameters()} == {torch.float32}
+        from pedmtl_ros.model.onednn import PackedConv2d
+        intent = {p.dtype for p in half.model.intent.parameters()} | {
+            m.bias.dtype for m in half.model.intent.modules()
+            if isinstance(m, PackedConv2d) and m.bias is not None}
+        assert intent == {torch.float32}
         if torch.backends.mkldnn.is_available():
             assert half.packed_layers == len(half.detector.net.conv_layers)
         gaps = []
@@ -501,6 +529,9 @@ def test_engine_warm_up_chooses_the_faster_layout_and_keeps_the_outputs(
             chosen._set_layout(layout)
             assert all(w.is_contiguous(memory_format=torch.channels_last) == (
                 layout == 'channels_last') for w in weights)
+            # the gates ring follows
+            assert chosen.gates.data.is_contiguous(memory_format=torch.channels_last) == (
+                layout == 'channels_last')
             _same_intention_after_reset(plain, chosen, frames)
 
 
@@ -508,7 +539,7 @@ def test_engine_warm_up_chooses_the_faster_layout_and_keeps_the_outputs(
 def test_engine_with_packed_cells_has_no_layout_to_choose(tiny_model):
     with StreamingEngine(tiny_model, optimize=True, lookahead=True) as engine:
         assert engine.intent_layout == 'packed'
-        assert engine.packed_intent_layers == 2 * len(engine.model.intent.cells)
+        assert engine.packed_intent_layers == 2 * len(engine.model.intent.cells) + 1
         engine.warm_up(rounds=1, choose_layout=True)
         assert engine.layout_ms is None and engine.intent_layout == 'packed'
 

@@ -102,13 +102,18 @@ class ConvLSTMCell(nn.Module):
 
     def _folded_step(self, gates, state):
         # gates: [N, 4 * hidden, H, W], the cell gate's rows doubled (fold_tanh): one
-        # sigmoid over the dense map, then tanh(x) = 2 * sigmoid(2 * x) - 1 twice
+        # sigmoid over the dense map, then tanh(x) = 2 * sigmoid(2 * x) - 1 twice, each
+        # multiplied out, i * g = 2 * i * s_g - i and o * tanh(c) = 2 * o * sigmoid(2 * c) - o,
+        # so that a step runs 8 elementwise kernels instead of 10 (on a window's last step,
+        # whose maps the detector has pushed out of the caches, each costs 10-40 us)
         n = self.hidden
         s = torch.sigmoid(gates)  # [N, 4 * hidden, H, W]
-        i, f, o = s[:, :n], s[:, n:2 * n], s[:, 2 * n:3 * n]
-        g = s[:, 3 * n:].mul(2.0).sub_(1.0)  # tanh of the cell gate, [N, hidden, H, W]
-        c = i * g if state is None else torch.addcmul(f * state[1], i, g)
-        h = o * torch.sigmoid(c * 2.0).mul_(2.0).sub_(1.0)
+        i, f, o, s_g = s[:, :n], s[:, n:2 * n], s[:, 2 * n:3 * n], s[:, 3 * n:]
+        if state is None:
+            c = torch.addcmul(i.neg(), i, s_g, value=2.0)  # [N, hidden, H, W]
+        else:
+            c = torch.addcmul(f * state[1], i, s_g, value=2.0).sub_(i)
+        h = torch.addcmul(o.neg(), o, torch.sigmoid(c * 2.0), value=2.0)
         return h, c
 
 
@@ -224,11 +229,14 @@ class ConvLSTMHead(nn.Module):
 
         For CPU inference at batch 1: the cells' small maps otherwise take PyTorch's im2col
         path (:mod:`~pedmtl_ros.model.onednn`). The readout, a 1x1 convolution to a few
-        logits, stays as it is: it ran faster unpacked. Where oneDNN is missing or switched
-        off, or the weights are not float32 or bfloat16 on the CPU, nothing changes.
+        logits, is packed too: it ran faster unpacked in a hot loop, but a window's last
+        step runs after the detector has swept the caches, and there, right after the
+        cells' packed convolutions, it took 78-84 us packed against 148-154 unpacked
+        (BENCHMARKS.md). Where oneDNN is missing or switched off, or the weights are not
+        float32 or bfloat16 on the CPU, nothing changes.
 
         :param size: ``(H, W)`` of the tapped maps the head will see (before its pooling)
-        :returns: the number of convolutions packed
+        :returns: the number of convolutions packed (the cells' and the readout's)
         """
         weight = self.out.weight
         if not can_pack(weight.device, weight.dtype):
@@ -241,6 +249,9 @@ class ConvLSTMHead(nn.Module):
                 if isinstance(conv, nn.Conv2d):
                     setattr(cell, name, PackedConv2d(conv, (1, conv.in_channels, height, width)))
                     packed += 1
+        if isinstance(self.out, nn.Conv2d):
+            self.out = PackedConv2d(self.out, (1, self.out.in_channels, height, width))
+            packed += 1
         return packed
 
     def readout(self, states):
