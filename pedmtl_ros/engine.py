@@ -275,12 +275,14 @@ class StreamingEngine:
             detector in channels-last memory format (on the CPU its convolutions through
             oneDNN with prepacked weights and the activation fused,
             :func:`~pedmtl_ros.model.darknet.pack_convolutions`; the count in
-            :attr:`packed_layers`), the ConvLSTM cells' convolutions prepacked the same way
+            :attr:`packed_layers`), the ConvLSTM's convolutions (its cells' and its readout)
+            prepacked the same way
             (:meth:`~pedmtl_ros.model.convlstm.ConvLSTMHead.pack_convolutions`; the count in
             :attr:`packed_intent_layers`) or, where they cannot be, the ConvLSTM in NCHW (or
             in the format :meth:`warm_up` times faster), and keep each frame's first-layer
-            ConvLSTM input projection in a second ring so it is computed once instead of
-            ``T`` times (outputs equal the reference within 1e-4)
+            ConvLSTM input projection in a second ring, laid out as the ConvLSTM's maps, so
+            it is computed once instead of ``T`` times (outputs equal the reference within
+            1e-4)
         :param lookahead: with ``optimize``, once a frame's result is out, run the next
             window's first ``T - 1`` ConvLSTM steps (its frames are all in) in a background
             thread, so the next frame waits for one step instead of ``T``. The arithmetic is

@@ -130,8 +130,8 @@ def test_detector_node_stamps_fields_unknown_then_known(run):
     text = log.read_text()
     assert -1 < text.find('engine warm in') < text.find('output /pedestrians/intent'), text
     assert re.search(r'engine warm in [0-9.]+ s; [1-9][0-9]* detector convolutions prepacked '
-                     r'for oneDNN, and [1-9][0-9]* of the ConvLSTM cells; detector in fp32; '
-                     r'heads in ', text), text
+                     r'for oneDNN, and [1-9][0-9]* of the ConvLSTM \(cells and readout\); '
+                     r'detector in fp32; heads in ', text), text
     # the bytes between the fields (after ``intent``) are zero, not leftover memory
     padding = INTENT_FIELDS[-2].offset + 1, INTENT_FIELDS[-1].offset
     rows = [bytes(c.data)[i:i + cloud.point_step] for c in harness.clouds

@@ -177,7 +177,7 @@ def test_run_soak_streams_through_the_node(tmp_path):
     # the node's warm-up line, recorded: without lookahead there is no order of heads to choose
     assert summary['node_warm_up'].startswith('engine warm in ')
     assert 'heads' not in summary['node_warm_up']
-    assert ' of the ConvLSTM cells' in summary['node_warm_up']  # packed all the same
+    assert ' of the ConvLSTM (cells and readout)' in summary['node_warm_up']  # packed all the same
     assert 'remap rule' not in done.stderr  # nor did rcl read it off the soak's command line
     assert summary['images_sent'] == pytest.approx(180, abs=3)
     # what was sent: the bag's own size, 640x360 bgr8

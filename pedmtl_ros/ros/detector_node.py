@@ -89,11 +89,12 @@ PARAMETERS = {
                         (0.0, 240.0)),
     'optimize': (True, 'fold batch norm into the convs, run the detector channels-last (on '
                        'the CPU through oneDNN, its weights prepacked once and the leaky ReLU '
-                       "fused; the startup log gives the count) and the ConvLSTM cells' "
-                       'convolutions prepacked the same way (without oneDNN: the ConvLSTM in '
-                       "the layout warm-up timed faster) with each cell's tanh run as a "
-                       'sigmoid, and compute the first ConvLSTM projection of each frame once '
-                       '(equal to the reference within 1e-4)',
+                       "fused; the startup log gives the count) and the ConvLSTM's "
+                       "convolutions (its cells' and its readout) prepacked the same way "
+                       '(without oneDNN: the ConvLSTM in the layout warm-up timed faster) '
+                       "with each cell's tanh run as a sigmoid, and compute the first "
+                       'ConvLSTM projection of each frame once (equal to the reference within '
+                       '1e-4)',
                  None),
     'precision': ('fp32', 'with optimize: the detector arithmetic, fp32 (the reference) or bf16 '
                           '(bfloat16, on the matrix units of CPUs with AMX: about 40% less '
@@ -378,7 +379,7 @@ class DetectorNode(Node):
             layout = self.engine.layout_ms
             packed, cells = self.engine.packed_layers, self.engine.packed_intent_layers
             chosen = f'; {packed} detector convolutions prepacked for oneDNN' if packed else ''
-            chosen += f', and {cells} of the ConvLSTM cells' if cells else ''
+            chosen += f', and {cells} of the ConvLSTM (cells and readout)' if cells else ''
             chosen += f'; detector in {self.engine.precision}'
             chosen += '' if layout is None else (
                 f'; ConvLSTM {self.engine.intent_layout.replace("_", "-")} (intention '
