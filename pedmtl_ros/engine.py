@@ -108,7 +108,8 @@ class FeatureRing:
         :param dtype: its element type
         :param memory_format: the layout of :attr:`data`, ``[T, C, H, W]``
             (``torch.channels_last``: each slot ``H x W x C``, as channels-last maps come)
-        :raises ValueError: for a capacity below 1
+        :raises ValueError: for a capacity below 1, or channels-last for maps that are not
+            ``(C, H, W)``
         """
         if capacity < 1:
             raise ValueError(f'capacity must be >= 1, got {capacity}')
@@ -127,7 +128,11 @@ class FeatureRing:
         between them and other maps of the layout stays on the dense path.
 
         :param memory_format: ``torch.contiguous_format`` or ``torch.channels_last``
+        :raises ValueError: for channels-last when the maps are not ``(C, H, W)``
         """
+        if memory_format == torch.channels_last and self.data.dim() != 4:
+            raise ValueError('a channels-last ring holds (C, H, W) maps, got '
+                             f'{tuple(self.data.shape[1:])}')
         self.data = self.data.contiguous(memory_format=memory_format)
 
     def __len__(self):
@@ -466,7 +471,10 @@ class StreamingEngine:
     def _advance(self, slots):
         with torch.inference_mode():
             start = time.perf_counter()
-            prefix = self.gates.data[slots].unsqueeze(0)  # [1, T - 1, 4 * hidden, H', W']
+            # T - 1 views of the ring's slots, [1, 4 * hidden, H', W'] each: gathering them
+            # into one tensor first copied 3.9 MB a frame (0.3-0.8 ms on one thread); the
+            # ring's next push waits for this job, and reset drops it first
+            prefix = [self.gates.data[slot][None] for slot in slots.tolist()]
             states = self.model.intent.advance(prefix)
             # and the hidden projections of the last step's states: the frame's own step
             # then adds only its input's

@@ -40,6 +40,18 @@ def test_convlstm_head_advance_in_parts_equals_the_whole_window():
     assert head.hidden_gates([None] * 3) == [None] * 3  # zero states add nothing
 
 
+def test_convlstm_head_advance_takes_a_sequence_of_maps_as_the_window():
+    head = _head()
+    gates = head.input_gates(torch.randn(5, 6, 3, 4))  # [T, 4 * hidden, H, W]
+    whole = head.advance(gates.unsqueeze(0))
+    # out of order in memory, as a wrapped ring's slots are: the list gives the order
+    slots = torch.cat([gates[3:], gates[:3]])
+    views = [slots[index][None] for index in (2, 3, 4, 0, 1)]
+    for (h_w, c_w), (h_v, c_v) in zip(whole, head.advance(views)):
+        torch.testing.assert_close(h_v, h_w, rtol=0, atol=0)
+        torch.testing.assert_close(c_v, c_w, rtol=0, atol=0)
+
+
 def test_convlstm_head_advance_uses_the_given_hidden_projections_for_its_first_step():
     head = _head()
     gates = head.input_gates(torch.randn(4, 6, 3, 4)).view(1, 4, -1, 3, 4)

@@ -81,6 +81,8 @@ def test_feature_ring_keeps_its_layout_and_values_through_pushes_and_relayout():
     assert torch.equal(ring.newest(2), maps[3:])
     ring.set_memory_format(torch.contiguous_format)
     assert ring.data.is_contiguous() and torch.equal(ring.ordered(), maps[2:])
+    with pytest.raises(ValueError, match=r'channels-last ring holds \(C, H, W\) maps, got \(4,\)'):
+        FeatureRing(2, (4,), memory_format=torch.channels_last)
 
 
 def _variant(tiny_model, overrides):
@@ -388,7 +390,8 @@ def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_mode
         monkeypatch.setattr(ahead.detector, 'rest', named_rest)
 
         def slow_advance(gates, states=None, h_gates=None):
-            if gates.shape[1] > 1:  # the steps ahead, not the frame's own step
+            steps = gates.shape[1] if torch.is_tensor(gates) else len(gates)
+            if steps > 1:  # the steps ahead (views of the ring's slots), not the frame's own
                 threading.Event().wait(0.5)
             return advance(gates, states, h_gates)
 

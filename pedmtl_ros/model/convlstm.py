@@ -180,7 +180,9 @@ class ConvLSTMHead(nn.Module):
         running ``1..T`` at once, so a window's first steps may be computed ahead of time,
         and with them the hidden projections that step ``k+1`` adds (:meth:`hidden_gates`).
 
-        :param gates: ``[N, T', 4 * hidden[0], H / pool, W / pool]``, oldest frame first
+        :param gates: ``[N, T', 4 * hidden[0], H / pool, W / pool]``, oldest frame first, or
+            a sequence of ``T'`` maps ``[N, 4 * hidden[0], H / pool, W / pool]`` (views of a
+            ring's slots, say, read without gathering them into one tensor first)
         :param states: each layer's ``(h, c)`` after the steps before (``None``: zeros)
         :param h_gates: :meth:`hidden_gates` of ``states``, for the first step (``None``:
             computed here)
@@ -190,7 +192,8 @@ class ConvLSTMHead(nn.Module):
         h_gates = list(h_gates) if h_gates is not None else [None] * len(self.cells)
         # unbind, not gates[:, t]: in training the backward of T selections zero-fills a
         # gradient of the whole window for each, that of one unbind stacks the T slices once
-        for x_gates in gates.unbind(1):  # T' of [N, 4 * hidden[0], H / pool, W / pool]
+        steps = gates.unbind(1) if torch.is_tensor(gates) else gates
+        for x_gates in steps:  # T' of [N, 4 * hidden[0], H / pool, W / pool]
             states[0] = self.cells[0].step(x_gates, states[0], h_gates[0])
             x = states[0][0]
             for index in range(1, len(self.cells)):
