@@ -203,6 +203,16 @@ class FeatureRing:
         """
         return self.data[self.newest_slots(count)]
 
+    def views(self, slots):
+        """
+        Return slots of the ring as views of :attr:`data`, without copying them.
+
+        :param slots: slot indices, as :meth:`newest_slots` names them
+        :returns: a list of ``[1, C, H, W]`` views, in the order given, each valid until its
+            slot is pushed over
+        """
+        return [self.data[slot][None] for slot in torch.as_tensor(slots).tolist()]
+
     def latest(self):
         """
         Return the newest frame as a view of its slot, without copying it.
@@ -457,7 +467,8 @@ class StreamingEngine:
             states, h_gates, self._ahead_span = ahead.result()
             newest = self.gates.latest()[None, None]  # [1, 1, 4 * hidden, H', W'], a view
             return head.readout(head.advance(newest, states, h_gates))
-        return head.forward_gates(self.gates.ordered().unsqueeze(0))
+        # the window as views of its slots, oldest first (ordered() copies a wrapped ring)
+        return head.forward_gates(self.gates.views(self.gates.newest_slots(self.gates.capacity)))
 
     def _schedule_ahead(self):
         steps = self.gates.capacity - 1
@@ -474,8 +485,7 @@ class StreamingEngine:
             # T - 1 views of the ring's slots, [1, 4 * hidden, H', W'] each: gathering them
             # into one tensor first copied 3.9 MB a frame (0.3-0.8 ms on one thread); the
             # ring's next push waits for this job, and reset drops it first
-            prefix = [self.gates.data[slot][None] for slot in slots.tolist()]
-            states = self.model.intent.advance(prefix)
+            states = self.model.intent.advance(self.gates.views(slots))
             # and the hidden projections of the last step's states: the frame's own step
             # then adds only its input's
             h_gates = self.model.intent.hidden_gates(states)

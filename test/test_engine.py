@@ -50,6 +50,19 @@ def test_feature_ring_newest_is_a_copy_in_order():
         ring.newest(4)
 
 
+def test_feature_ring_views_are_its_slots_in_the_order_named():
+    ring = FeatureRing(3, (1, 1, 1))
+    for value in range(4):  # wrapped: holds 1, 2, 3 in slots 1, 2, 0
+        ring.push(torch.full((1, 1, 1), float(value)))
+    views = ring.views(ring.newest_slots(3))
+    assert [v.shape for v in views] == [(1, 1, 1, 1)] * 3
+    assert [v.item() for v in views] == [1.0, 2.0, 3.0]
+    assert [v.data_ptr() for v in views] == [ring.data[s].data_ptr() for s in (1, 2, 0)]
+    ring.push(torch.full((1, 1, 1), 9.0))  # over slot 1: its view sees it, no copy was made
+    assert [v.item() for v in views] == [9.0, 2.0, 3.0]
+    assert ring.views([]) == []
+
+
 def test_feature_ring_latest_is_a_view_of_the_newest_slot():
     ring = FeatureRing(2, (1, 1, 1))
     with pytest.raises(ValueError, match='empty ring'):

@@ -167,7 +167,8 @@ class ConvLSTMHead(nn.Module):
         """
         Run the recurrence from first-layer input projections.
 
-        :param gates: ``[N, T, 4 * hidden[0], H / pool, W / pool]``, oldest frame first
+        :param gates: ``[N, T, 4 * hidden[0], H / pool, W / pool]``, oldest frame first, or a
+            sequence of ``T`` maps, as :meth:`advance` takes them
         :returns: intention logits ``[N, A, N_I, H, W]`` for the last frame
         """
         return self.readout(self.advance(gates))
