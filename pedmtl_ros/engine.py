@@ -185,13 +185,13 @@ class FeatureRing:
         The slots hold those frames until ``capacity - count`` more are pushed.
 
         :param count: how many (at most ``len(self)``)
-        :returns: ``[count]`` int64 slot indices into :attr:`data`, on its device
+        :returns: ``[count]`` int64 slot indices into :attr:`data`, on the CPU (their users
+            take them as numbers, :meth:`views`; on a GPU, a device copy would have to sync)
         :raises ValueError: when fewer frames are buffered
         """
         if not 0 <= count <= len(self):
             raise ValueError(f'{count} frames asked of a ring holding {len(self)}')
-        index = (self.next - count + torch.arange(count)) % self.capacity
-        return index.to(self.data.device)
+        return (self.next - count + torch.arange(count)) % self.capacity
 
     def newest(self, count):
         """
@@ -201,7 +201,7 @@ class FeatureRing:
         :returns: ``[count, C, H, W]``, owned by the caller (later pushes do not change it)
         :raises ValueError: when fewer frames are buffered
         """
-        return self.data[self.newest_slots(count)]
+        return self.data[self.newest_slots(count).to(self.data.device)]
 
     def views(self, slots):
         """
@@ -536,7 +536,7 @@ class StreamingEngine:
         window = self.gates.data.unsqueeze(0)  # [1, T, 4 * hidden, H', W']
         with torch.inference_mode():
             if self.lookahead:
-                slots = torch.arange(t - 1, device=self.gates.data.device)
+                slots = torch.arange(t - 1)
                 states, h_gates, _ = self.ahead_pool.submit(self._advance, slots).result()
                 newest = head.input_gates(tap).unsqueeze(1)  # [1, 1, 4 * hidden, H', W']
                 logits = head.readout(head.advance(newest, states, h_gates))
