@@ -295,9 +295,9 @@ class StreamingEngine:
             (:meth:`~pedmtl_ros.model.convlstm.ConvLSTMHead.pack_convolutions`; the count in
             :attr:`packed_intent_layers`) or, where they cannot be, the ConvLSTM in NCHW (or
             in the format :meth:`warm_up` times faster), and keep each frame's first-layer
-            ConvLSTM input projection in a second ring, laid out as the ConvLSTM's maps, so
-            it is computed once instead of ``T`` times (outputs equal the reference within
-            1e-4)
+            ConvLSTM input projection in the ring instead of its tap, laid out as the
+            ConvLSTM's maps, so it is computed once instead of ``T`` times (outputs equal the
+            reference within 1e-4; :attr:`ring` is then :attr:`gates`)
         :param lookahead: with ``optimize``, once a frame's result is out, run the next
             window's first ``T - 1`` ConvLSTM steps (its frames are all in) in a background
             thread, so the next frame waits for one step instead of ``T``. The arithmetic is
@@ -350,12 +350,19 @@ class StreamingEngine:
         self.intent_threshold = intent_threshold
         self.max_detections = max_detections
         self.pedestrian_class = model.config.pedestrian_class
-        shape = (self.detector.tap_channels,) + tuple(self.detector.grid)
-        self.ring = FeatureRing(model.config.seq_len, shape, self.device)
-        gate_shape = (model.intent.cells[0].input_conv.out_channels,) + tuple(
-            size // model.intent.pool for size in self.detector.grid)
-        self.gates = FeatureRing(model.config.seq_len, gate_shape, self.device) \
-            if optimize else None  # laid out as the ConvLSTM is (_set_layout)
+        # the window's ring: the taps on the reference path; optimized, their first-layer
+        # projections (gates), laid out as the ConvLSTM is (_set_layout) and pushed by the
+        # intention stage. The optimized path keeps no taps: nothing reads them, and the
+        # copy of each channels-last tap into an NCHW ring took 170-180 us a frame on the
+        # latency path (BENCHMARKS.md)
+        if optimize:
+            gate_shape = (model.intent.cells[0].input_conv.out_channels,) + tuple(
+                size // model.intent.pool for size in self.detector.grid)
+            self.gates = FeatureRing(model.config.seq_len, gate_shape, self.device)
+            self.ring = self.gates
+        else:
+            shape = (self.detector.tap_channels,) + tuple(self.detector.grid)
+            self.ring, self.gates = FeatureRing(model.config.seq_len, shape, self.device), None
         # Every helper thread below runs its torch work on one intra-op thread (OpenMP keeps
         # the count per thread). A helper with more would open a second OpenMP team, and
         # libgomp, managing more threads than cores, then throttles the spin-waits of every
@@ -626,10 +633,17 @@ class StreamingEngine:
             if self.optimize:
                 x = x.contiguous(memory_format=torch.channels_last).to(self.dtype)
             tap, cache = self.detector.trunk(x)
-            self.ring.push(tap[0])
+            window = None
+            if self.optimize:
+                # the intention stage pushes this frame's projection: the window is full
+                # then if it holds all but one frame now
+                ready = len(self.gates) + 1 >= self.gates.capacity
+            else:
+                self.ring.push(tap[0])
+                ready = self.ring.full
             timings['trunk'] = (start, time.perf_counter())
-            ready = self.ring.full
-            window = self.ring.ordered() if ready and not self.optimize else None
+            if ready and not self.optimize:
+                window = self.ring.ordered()
         return tap, cache, ready, window
 
     def process(self, image, source_size=None):

@@ -216,7 +216,7 @@ def test_engine_optimized_path_equals_reference(tiny_model, overrides):
             StreamingEngine(tiny_model, optimize=True, **kwargs) as fast:
         for index, frame in enumerate(frames):
             a, b = ref.process(frame), fast.process(frame)
-            assert a.intent_ready == b.intent_ready
+            assert (a.intent_ready, a.buffer_fill) == (b.intent_ready, b.buffer_fill)
             # near-equal scores may swap places: compare cell by cell
             oa, ob = (r.detections.cells @ torch.tensor([10000, 10, 1]) for r in (a, b))
             oa, ob = oa.argsort(), ob.argsort()
@@ -231,12 +231,16 @@ def test_engine_optimized_path_equals_reference(tiny_model, overrides):
                 assert max(abs(got[c] - want[c]) for c in want) < 1e-4, index
     assert all(layer.bn is None for layer in fast.model.modules()
                if hasattr(layer, 'bn'))
+    # the reference's ring holds the taps; the optimized one keeps only their projections
+    cells = fast.model.intent.cells
+    assert ref.ring.data.shape[1] == tiny_model.detector.tap_channels and ref.gates is None
+    assert fast.ring is fast.gates
+    assert fast.ring.data.shape[1] == cells[0].input_conv.out_channels
     # the detector in NHWC and the ConvLSTM cells, their convolutions packed for oneDNN where
     # it is there; the ConvLSTM, whose gates are channel slices, in NCHW
     convs = {part: [m.weight for m in getattr(fast.model, part).modules()
                     if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1)]
              for part in ('detector', 'intent')}
-    cells = fast.model.intent.cells
     if torch.backends.mkldnn.is_available():
         assert fast.packed_layers == len(fast.detector.net.conv_layers)
         assert fast.packed_intent_layers == 2 * len(cells) + 1  # and the readout
