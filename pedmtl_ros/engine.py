@@ -414,9 +414,7 @@ class StreamingEngine:
     def reset(self):
         """Empty the ring buffer: intention is unknown until it refills."""
         self._drop_ahead()  # first: the steps ahead read the ring
-        self.ring.reset()
-        if self.gates is not None:
-            self.gates.reset()
+        self.ring.reset()  # optimized, the gates ring: the engine keeps one ring either way
 
     def close(self):
         """Stop the head threads."""
@@ -633,7 +631,6 @@ class StreamingEngine:
             if self.optimize:
                 x = x.contiguous(memory_format=torch.channels_last).to(self.dtype)
             tap, cache = self.detector.trunk(x)
-            window = None
             if self.optimize:
                 # the intention stage pushes this frame's projection: the window is full
                 # then if it holds all but one frame now
@@ -642,8 +639,7 @@ class StreamingEngine:
                 self.ring.push(tap[0])
                 ready = self.ring.full
             timings['trunk'] = (start, time.perf_counter())
-            if ready and not self.optimize:
-                window = self.ring.ordered()
+            window = self.ring.ordered() if ready and not self.optimize else None
         return tap, cache, ready, window
 
     def process(self, image, source_size=None):
