@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import os
 from pathlib import Path
 import sys
 
@@ -274,8 +275,9 @@ def cmd_train(args):
                          cache_dir=args.cache or '')
     result = train(args.root, args.out, config, init=args.init, resume=args.resume,
                    head_from=args.head_from)
-    print(f'best validation loss {result["best_val_loss"]:.4f} after {result["epochs_run"]} '
-          f'epochs: {result["best"]}')
+    if int(os.environ.get('RANK', 0)) == 0:  # under torchrun, rank 0 reports as it writes
+        print(f'best validation loss {result["best_val_loss"]:.4f} after {result["epochs_run"]} '
+              f'epochs: {result["best"]}')
     return 0
 
 

@@ -13,7 +13,9 @@ A run directory holds ``last.safetensors`` (with the optimiser state, for ``--re
 and augmentation are seeded per epoch, so a resumed run repeats an uninterrupted one.
 
 Multi-GPU: ``torchrun --nproc_per_node=N -m pedmtl_ros.cli train ROOT --device cuda ...``
-runs PyTorch DDP, each rank on its share of every epoch's batches; rank 0 writes the run.
+runs PyTorch DDP (on the CPU, ``gloo``), each rank on an equal share of every epoch's batches
+(:func:`rank_share`), validating on its share of the validation samples; the losses are the
+means over all ranks, and rank 0 writes the run.
 """
 
 import copy
@@ -200,6 +202,40 @@ def tap_keys(samples, step, seq, flip_windows):
     return sorted(keys)
 
 
+def rank_share(items, rank, world):
+    """
+    Give one DDP rank its share of an epoch's batches, every rank as many.
+
+    Each of a DDP step's collectives waits for every rank, so a rank with one batch more
+    would pair its extra step with another rank's next collective, and the run would
+    desynchronise. Where the batches do not divide, the first ones run again at the end
+    (as PyTorch's ``DistributedSampler`` pads).
+
+    :param items: the epoch's batches, in order
+    :param rank: this rank, ``0 <= rank < world``
+    :param world: the number of ranks
+    :returns: every ``world``-th item from ``rank`` of the list padded to a multiple of
+        ``world``: ``ceil(len(items) / world)`` items (the list itself for one rank)
+    :raises ValueError: for a rank outside ``[0, world)``
+    """
+    if not 0 <= rank < world:
+        raise ValueError(f'rank must lie in [0, {world}), got {rank}')
+    if world == 1 or not items:
+        return list(items)
+    count = math.ceil(len(items) / world) * world
+    return [items[i % len(items)] for i in range(rank, count, world)]
+
+
+def _all_mean(total, count, world, device):
+    # the mean over every rank's samples: the sums and counts summed across ranks (on the
+    # ranks' device: NCCL reduces CUDA tensors only)
+    if world > 1:
+        both = torch.tensor([float(total), float(count)], dtype=torch.float64, device=device)
+        torch.distributed.all_reduce(both)
+        total, count = both.tolist()
+    return total / max(count, 1)
+
+
 def _optimizer_tensors(optimizer):
     state = optimizer.state_dict()
     tensors = {f'optim.{index}.{key}': value for index, slots in state['state'].items()
@@ -247,6 +283,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     device = torch.device(config.device if config.device == 'cpu' else
                           f'cuda:{int(os.environ.get("LOCAL_RANK", 0))}')
     if world > 1:
+        if device.type == 'cuda':
+            torch.cuda.set_device(device)  # each rank's NCCL communicator on its own GPU
         torch.distributed.init_process_group('nccl' if device.type == 'cuda' else 'gloo')
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -322,7 +360,10 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         _restore_optimizer(optimizer, loaded['tensors'], groups)
     # the module each mode trains: the detector, the intention head, or both
     net = {'detector': model.detector, 'auxiliary': model.intent, 'multitask': model}[config.mode]
+    # validation runs the module itself, each rank on its share, without DDP's collectives
+    inner = net
     if world > 1:
+        # a Darknet cfg may hold a layer no output reads: its parameters get no gradient
         net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
     use_amp = device.type == 'cuda' or config.amp
     anchors = model.detector.anchors
@@ -337,7 +378,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         # model's, far inside the float16 the taps are kept in (1e-3)
         trunk = copy.deepcopy(model.detector).eval()
         prepare_detector(trunk, torch.float32, (16, 3) + tuple(trunk.input_size), device)
-        bar = Progress('tapping frozen trunk', len(needed))
+        bar = Progress('tapping frozen trunk', len(needed)) if rank == 0 else None
         with torch.no_grad():
             for i in range(0, len(needed), 16):
                 chunk = needed[i:i + 16]
@@ -346,12 +387,14 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                 tap, _ = trunk.trunk(x.contiguous(memory_format=torch.channels_last))
                 for key, t in zip(chunk, tap.half().cpu().contiguous()):
                     taps[key] = t
-                bar.update(len(chunk))
-        bar.close()
+                if bar:
+                    bar.update(len(chunk))
+        if bar:
+            bar.close()
         del trunk
 
-    def batch_loss(batch, split, epoch_rng):
-        """Compute one batch's losses; augmentation only on train batches."""
+    def batch_loss(batch, split, epoch_rng, module):
+        """Compute one batch's losses through ``module``; augmentation only on train batches."""
         flips = (epoch_rng.random(len(batch)) < 0.5) if split == 'train' else [False] * len(batch)
         gains = epoch_rng.uniform(0.75, 1.25, len(batch)) if split == 'train' else \
             [1.0] * len(batch)
@@ -364,7 +407,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                 # fully occluded pedestrians are invisible: not detection targets
                 targets = [_targets(vids[v], f, fl, visible_only=True)
                            for (v, f), fl in zip(batch, flips)]
-                parts = region_loss(net(x).float(),
+                parts = region_loss(module(x).float(),
                                     [{k: t.to(device) for k, t in tg.items()} for tg in targets],
                                     anchors, box_loss)
                 return parts['total'], {'det': parts['total'].item()}
@@ -377,13 +420,13 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                                                    for frame in window_frames(f, step, seq)])
                                       for (v, f, _, _), fl in zip(batch, mirror)])
                 window = window.to(device).float()
-                intent = net(window)
+                intent = module(window)
                 loss, _ = intention_loss(intent.float(), targets, anchors)
                 return loss, {'intent': loss.item()}
             clips = torch.stack([torch.stack([_image(cache, vids[v], frame, fl, g)
                                               for frame in window_frames(f, step, seq)])
                                  for (v, f, _, _), fl, g in zip(batch, mirror, gains)])
-            raw, intent = net(clips.to(device))
+            raw, intent = module(clips.to(device))
             visible = [{k: t.to(device) for k, t in _targets(vids[v], f, fl, True).items()}
                        for (v, f, _, _), fl in zip(batch, mirror)]
             det = region_loss(raw.float(), visible, anchors, box_loss)['total']
@@ -393,17 +436,22 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     @torch.no_grad()
     def evaluate_split(split):
         model.eval()
+        if world > 1:
+            # the batch-norm statistics rank 0 saves: each rank's last step moved its own
+            for buffer in inner.buffers():
+                torch.distributed.broadcast(buffer, 0)
         rng = np.random.default_rng(config.seed)
         chosen = samples[split]
         if config.val_samples and len(chosen) > config.val_samples:
             chosen = [chosen[i] for i in sorted(rng.choice(len(chosen), config.val_samples,
                                                            replace=False))]
+        chosen = chosen[rank::world]
         total, count = 0.0, 0
         for i in range(0, len(chosen), config.batch_size):
-            loss, _ = batch_loss(chosen[i:i + config.batch_size], split, rng)
+            loss, _ = batch_loss(chosen[i:i + config.batch_size], split, rng, inner)
             total += loss.item() * len(chosen[i:i + config.batch_size])
             count += len(chosen[i:i + config.batch_size])
-        return total / max(count, 1)
+        return _all_mean(total, count, world, device)  # the same on every rank: the same stop
 
     # --- the loop --------------------------------------------------------------------------
     passes = math.ceil(len(samples['train']) / config.batch_size)  # batches in one pass
@@ -418,7 +466,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                    for i in range(0, len(order), config.batch_size)]
         if config.steps_per_epoch:
             batches = batches[:config.steps_per_epoch]
-        batches = batches[rank::world]
+        batches = rank_share(batches, rank, world)
+        # the ranks share the shuffle; each other rank augments from a stream of its own
+        aug_rng = epoch_rng if rank == 0 else np.random.default_rng([config.seed, epoch, rank])
         model.train()
         if config.mode == 'auxiliary':
             model.freeze_detector()
@@ -427,7 +477,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         for index, indices in enumerate(batches):
             for group in optimizer.param_groups:
                 group['lr'] = learning_rate(config, epoch + index / len(batches))
-            loss, _ = batch_loss([samples['train'][i] for i in indices], 'train', epoch_rng)
+            loss, _ = batch_loss([samples['train'][i] for i in indices], 'train', aug_rng, net)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 10.0)
@@ -438,7 +488,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         if bar:
             bar.close()
         val_loss = evaluate_split('val')
-        row = {'epoch': epoch + 1, 'train_loss': float(np.mean(losses)), 'val_loss': val_loss,
+        train_loss = _all_mean(sum(losses), len(losses), world, device)
+        row = {'epoch': epoch + 1, 'train_loss': train_loss, 'val_loss': val_loss,
                'lr': learning_rate(config, epoch)}
         rows.append(row)
         improved = val_loss < best
@@ -464,6 +515,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
             break
     if world > 1:
         torch.distributed.destroy_process_group()
-    (out_dir / 'run.json').write_text(json.dumps({'config': asdict(config), 'history': rows},
-                                                 indent=2))
+    if rank == 0:
+        (out_dir / 'run.json').write_text(json.dumps({'config': asdict(config),
+                                                     'history': rows}, indent=2))
     return {'best_val_loss': best, 'epochs_run': len(rows), 'best': out_dir / 'best.safetensors'}

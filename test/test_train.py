@@ -1,12 +1,16 @@
 """Training: each mode learns on a tiny synthetic set; checkpoints reload; resume repeats."""
 
-from conftest import tiny_config
+import json
+import subprocess
+import sys
+
+from conftest import REPO, tiny_config
 import numpy as np
 from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
 from pedmtl_ros.data.frames import VideoTargets
 from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.model.multitask import MultitaskNet
-from pedmtl_ros.train import _targets, learning_rate, tap_keys, train, TrainConfig
+from pedmtl_ros.train import _targets, learning_rate, rank_share, tap_keys, train, TrainConfig
 import pytest
 import torch
 
@@ -205,6 +209,46 @@ def test_train_weight_decay_reaches_the_optimizer(tiny_set, tmp_path):
                       weight_decay=0.05)
     assert [g['weight_decay'] for g in last['extra']['optimizer_groups']] == [0.05]
     assert last['extra']['train_config']['weight_decay'] == 0.05
+
+
+@pytest.mark.parametrize('mode', ['detector', 'auxiliary', 'multitask'])
+def test_train_ddp_ranks_share_uneven_batches_and_rank_0_writes(tiny_set, tmp_path, mode):
+    # two CPU ranks (gloo) on 5 batches an epoch: a rank with a step more desynchronised
+    # DDP's collectives, and the run failed
+    root, init, cache = tiny_set
+    out = tmp_path / mode
+    command = [sys.executable, '-m', 'torch.distributed.run', '--standalone',
+               '--nproc_per_node=2', '-m', 'pedmtl_ros.cli', 'train', str(root), '--mode', mode,
+               '--init', str(init), '--out', str(out), '--epochs', '2', '--batch', '2',
+               '--steps-per-epoch', '5', '--val-samples', '5', '--lr', '3e-3',
+               '--patience', '10', '--cache', str(cache)]
+    run = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.stdout.count('best validation loss') == 1  # rank 0 alone reports
+    last = load_checkpoint(out / 'last.safetensors')
+    history = last['extra']['history']
+    assert [row['epoch'] for row in history] == [1, 2]
+    assert json.loads((out / 'run.json').read_text())['history'] == history
+    start = load_checkpoint(init)['model'].state_dict()
+    trained = {k for k, v in last['model'].state_dict().items()
+               if v.is_floating_point() and not torch.equal(v, start[k])}
+    assert trained  # the ranks' steps reached the weights rank 0 saved
+
+
+def test_rank_share_gives_every_rank_as_many_batches():
+    for count in range(8):
+        items = list(range(count))
+        for world in (1, 2, 3, 4):
+            shares = [rank_share(items, rank, world) for rank in range(world)]
+            assert len({len(share) for share in shares}) == 1
+            assert sorted({i for share in shares for i in share}) == items
+            assert len(shares[0]) == -(-count // world)
+    assert rank_share([3, 1, 2], 0, 1) == [3, 1, 2]
+    # five batches on two ranks: the first runs again, last, on rank 1
+    assert rank_share(list('abcde'), 0, 2) == list('ace')
+    assert rank_share(list('abcde'), 1, 2) == list('bda')
+    with pytest.raises(ValueError, match='rank must lie in'):
+        rank_share([1, 2], 2, 2)
 
 
 def test_tap_keys_mirror_only_training_windows():
