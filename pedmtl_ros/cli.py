@@ -272,6 +272,7 @@ def cmd_train(args):
                          keep_head=args.keep_head, weight_decay=args.weight_decay,
                          flip_windows=args.flip_windows, window_stride=args.window_stride,
                          intent_pool=args.intent_pool, iou_weight=args.iou_loss,
+                         anchor_assignment=args.anchor_assignment,
                          cache_dir=args.cache or '')
     result = train(args.root, args.out, config, init=args.init, resume=args.resume,
                    head_from=args.head_from)
@@ -544,6 +545,10 @@ def build_parser():
                             "0: the PIE protocol's 7, which validation keeps)")
     train.add_argument('--iou-loss', type=float, default=0.0,
                        help="weight of a 1 - GIoU box loss beside Darknet's (0: Darknet's only)")
+    train.add_argument('--anchor-assignment', choices=('best', 'free'),
+                       help="best: Darknet's (boxes of a frame may share a cell and anchor); "
+                            'free: such a box takes the best anchor free in its cell '
+                            "(default: the init checkpoint's, else best)")
     train.add_argument('--device', default='cpu')
     train.add_argument('--amp', action='store_true',
                        help='bfloat16 autocast on the CPU too (always on with cuda); fast on '

@@ -20,6 +20,8 @@ PIE_CLASSES = ('pedestrian', 'crosswalk', 'vehicle', 'traffic_light')
 INTENT_NOT_CROSSING = 0
 INTENT_CROSSING = 1
 INTENT_UNKNOWN = 255
+# how training gives a ground-truth box its cell and anchor (ModelConfig.anchor_assignment)
+ANCHOR_ASSIGNMENTS = ('best', 'free')
 # the Fast DDS profile in config/ for raw images over the default 512 KiB shared-memory segment
 LARGE_IMAGES_PROFILE = 'fastdds_large_images.xml'
 
@@ -96,6 +98,12 @@ class ModelConfig:
     :param intent_pool: the ConvLSTM runs on the tapped map average-pooled by this factor and
         its logits are repeated back over the detector grid (1: the paper; 2 runs a stride-16
         grid's recurrence at stride 32)
+    :param anchor_assignment: how training gives each ground-truth box its cell and anchor,
+        which the intention protocol's oracle association reads too: ``best`` (Darknet: the
+        anchor of best shape IoU, shared where two boxes of a frame have the same cell and
+        best anchor) or ``free`` (a box whose best anchor is taken in its cell gets the best
+        one free there; :func:`~pedmtl_ros.model.box_coding.encode_targets`). Inference
+        does not depend on it
     :param name: a label for the preset or experiment
     """
 
@@ -109,6 +117,7 @@ class ModelConfig:
     lstm_deep_input_kernel: int = 0
     num_intents: int = 2
     intent_pool: int = 1
+    anchor_assignment: str = 'best'
     name: str = 'custom'
 
     def __post_init__(self):
@@ -131,6 +140,9 @@ class ModelConfig:
                 raise ValueError(f'{key} must be odd or 0 (as lstm_kernel), got {kernel}')
         if self.intent_pool < 1:
             raise ValueError(f'intent_pool must be >= 1, got {self.intent_pool}')
+        if self.anchor_assignment not in ANCHOR_ASSIGNMENTS:
+            raise ValueError(f'anchor_assignment must be one of {ANCHOR_ASSIGNMENTS}, got '
+                             f'{self.anchor_assignment!r}')
 
     @property
     def pedestrian_class(self):

@@ -93,7 +93,7 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     :raises ValueError: for an unknown precision
     """
     from pedmtl_ros.engine import detector_dtype, prepare_detector
-    from pedmtl_ros.train import default_cache_dir
+    from pedmtl_ros.train import assignment_order, default_cache_dir
     dtype = detector_dtype(precision)
     path = Path(checkpoint) if checkpoint else default_checkpoint()
     loaded = load_checkpoint(path, device)
@@ -177,17 +177,24 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
               'fps': fps, 'seq_len': seq,
               'tap_layer': model.config.tap_layer, 'model': model.config.name,
               'association': 'ground-truth box -> its responsible (i, j, k) (oracle tracking)',
+              'anchor_assignment': model.config.anchor_assignment,
               'rows': {}}
     anchors = model.detector.anchors
+    free = model.config.anchor_assignment == 'free'
     for name, windows in rows.items():
         labels, scores, groups = [], [], []
         for v, f, ped_id, label in windows:
             video = videos[v]
             row = video.ped_ids[f].index(ped_id)
-            box = torch.from_numpy(video.boxes[f][row:row + 1])
-            coded = encode_targets(box, model.detector.grid, anchors)
+            if free:  # the cell and anchor training gave it among the frame's boxes
+                order = assignment_order(video.hidden[f])
+                boxes = torch.from_numpy(np.array(video.boxes[f][order]))
+                at = int(np.flatnonzero(order == row)[0])
+            else:  # Darknet's: its own best anchor, whatever the other boxes
+                boxes, at = torch.from_numpy(video.boxes[f][row:row + 1]), 0
+            coded = encode_targets(boxes, model.detector.grid, anchors, free)
             p = probs[(v, f)]
-            scores.append(float(p[coded['anchor'][0], coded['row'][0], coded['col'][0]]))
+            scores.append(float(p[coded['anchor'][at], coded['row'][at], coded['col'][at]]))
             labels.append(label)
             groups.append((v, ped_id))
         metrics = binary_metrics(labels, scores, groups=groups)

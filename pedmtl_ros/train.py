@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
-from pedmtl_ros.config import preset
+from pedmtl_ros.config import ANCHOR_ASSIGNMENTS, preset
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import (detection_samples, frame_step, FrameCache, split_videos,
                                     video_targets, window_frames, window_samples)
@@ -87,6 +87,9 @@ class TrainConfig:
         about 7 times the windows, each shifted by one sample from the last
     :param iou_weight: weight of the region loss's ``1 - GIoU`` box term
         (:class:`~pedmtl_ros.model.loss.RegionLossConfig`; 0: Darknet's loss)
+    :param anchor_assignment: the model's
+        :attr:`~pedmtl_ros.config.ModelConfig.anchor_assignment`, ``best`` or ``free``
+        (``None``: the init checkpoint's, else ``best``), recorded in its checkpoints
     :param device: ``cpu`` or ``cuda``
     :param amp: bfloat16 autocast on the CPU as well (on CUDA it is always on): the
         convolutions run on the matrix units of CPUs that have them (AMX), and the edge16
@@ -117,6 +120,7 @@ class TrainConfig:
     flip_windows: bool = False
     window_stride: int = 0
     iou_weight: float = 0.0
+    anchor_assignment: str = None
     device: str = 'cpu'
     amp: bool = False
     cache_dir: str = ''
@@ -137,6 +141,9 @@ class TrainConfig:
             raise ValueError('epochs, batch_size and lr must be positive')
         if not self.iou_weight >= 0:
             raise ValueError(f'iou_weight must be >= 0, got {self.iou_weight}')
+        if self.anchor_assignment not in (None,) + ANCHOR_ASSIGNMENTS:
+            raise ValueError(f'anchor_assignment must be one of {ANCHOR_ASSIGNMENTS}, got '
+                             f'{self.anchor_assignment!r}')
         if self.window_stride < 0:
             raise ValueError(f'window_stride must be >= 0, got {self.window_stride}')
         if not self.weight_decay >= 0:
@@ -167,8 +174,29 @@ def learning_rate(config, progress):
     return config.lr * 0.5 * (1.0 + math.cos(math.pi * progress / config.epochs))
 
 
-def _targets(video, frame, flip, visible_only=False):
-    keep = ~video.hidden[frame] if visible_only else np.ones(len(video.labels[frame]), bool)
+def assignment_order(hidden):
+    """
+    Order a frame's boxes for the anchor assignment: the visible ones first.
+
+    With ``free`` assignment a box's anchor depends on the boxes before it. The region loss
+    sees only the visible boxes, so the intention loss, and the protocol's oracle association,
+    list them first, in the same order, and the hidden ones after: every visible pedestrian
+    then has the cell and anchor its detection trains.
+
+    :param hidden: ``[M]`` bool, the fully occluded boxes
+    :returns: ``[M]`` indices into the frame's boxes
+    """
+    hidden = np.asarray(hidden, bool)
+    return np.concatenate([np.flatnonzero(~hidden), np.flatnonzero(hidden)])
+
+
+def _targets(video, frame, flip, visible_only=False, visible_first=False):
+    if visible_only:
+        keep = np.flatnonzero(~video.hidden[frame])
+    elif visible_first:
+        keep = assignment_order(video.hidden[frame])
+    else:
+        keep = np.arange(len(video.labels[frame]))
     boxes = torch.from_numpy(np.array(video.boxes[frame][keep]))
     if flip:
         boxes = torch.stack([1 - boxes[:, 2], boxes[:, 1], 1 - boxes[:, 0], boxes[:, 3]], 1)
@@ -318,6 +346,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         raise ValueError('auxiliary training freezes a trained detector: pass --init CK')
     else:
         model = MultitaskNet(preset(config.preset, **{'tap_layer': 18, **head}))
+    if config.anchor_assignment and config.anchor_assignment != model.config.anchor_assignment:
+        # the targets' assignment, not the network: the weights stay as they are
+        model.config = replace(model.config, anchor_assignment=config.anchor_assignment)
     if head_from:  # it takes precedence over --keep-head's: one transfer
         head_source = (load_checkpoint(head_from)['model'].intent, head_from)
     if head_source is not None:
@@ -367,7 +398,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
     use_amp = device.type == 'cuda' or config.amp
     anchors = model.detector.anchors
-    box_loss = RegionLossConfig(iou_scale=config.iou_weight)
+    free = model.config.anchor_assignment == 'free'
+    box_loss = RegionLossConfig(iou_scale=config.iou_weight, free_anchors=free)
 
     # --- tapped features of the frozen trunk, computed once (auxiliary) --------------------
     taps = {}
@@ -413,7 +445,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                 return parts['total'], {'det': parts['total'].item()}
             # a window is mirrored whole, or not at all
             mirror = [bool(fl) and config.flip_windows for fl in flips]
-            targets = [{k: t.to(device) for k, t in _targets(vids[v], f, fl).items()}
+            # the visible boxes first, as the region loss lists them (assignment_order)
+            targets = [{k: t.to(device)
+                        for k, t in _targets(vids[v], f, fl, visible_first=free).items()}
                        for (v, f, _, _), fl in zip(batch, mirror)]
             if config.mode == 'auxiliary':
                 window = torch.stack([torch.stack([taps[(split, v, frame, fl)]
@@ -421,7 +455,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                                       for (v, f, _, _), fl in zip(batch, mirror)])
                 window = window.to(device).float()
                 intent = module(window)
-                loss, _ = intention_loss(intent.float(), targets, anchors)
+                loss, _ = intention_loss(intent.float(), targets, anchors, free)
                 return loss, {'intent': loss.item()}
             clips = torch.stack([torch.stack([_image(cache, vids[v], frame, fl, g)
                                               for frame in window_frames(f, step, seq)])
@@ -430,7 +464,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
             visible = [{k: t.to(device) for k, t in _targets(vids[v], f, fl, True).items()}
                        for (v, f, _, _), fl in zip(batch, mirror)]
             det = region_loss(raw.float(), visible, anchors, box_loss)['total']
-            aux, _ = intention_loss(intent.float(), targets, anchors)
+            aux, _ = intention_loss(intent.float(), targets, anchors, free)
             return det + config.intent_weight * aux, {'det': det.item(), 'intent': aux.item()}
 
     @torch.no_grad()

@@ -86,3 +86,28 @@ def test_shared_slots_marks_boxes_with_the_same_cell_and_anchor():
     ])
     assert shared_slots(boxes, (2, 4), anchors).tolist() == [True, True, False, False]
     assert shared_slots(torch.zeros(0, 4), (2, 4), anchors).shape == (0,)
+
+
+def test_encode_targets_free_gives_a_shared_slot_the_best_anchor_left_in_its_cell():
+    anchors = [(0.4, 0.8), (2.0, 0.5), (0.5, 0.9)]
+    # a 2x4 grid: the first three boxes in cell (0, 0), tall: anchor 0 best, then 2, then 1
+    boxes = torch.tensor([
+        [0.02, 0.05, 0.10, 0.40],
+        [0.12, 0.10, 0.22, 0.45],
+        [0.05, 0.05, 0.14, 0.42],
+        [0.07, 0.08, 0.16, 0.44],  # a fourth: every anchor of the cell taken, its best again
+        [0.52, 0.55, 0.60, 0.90],  # cell (1, 2), alone
+    ])
+    best = encode_targets(boxes, (2, 4), anchors)
+    free = encode_targets(boxes, (2, 4), anchors, free=True)
+    assert best['anchor'].tolist() == [0, 0, 0, 0, 0]
+    assert free['anchor'].tolist() == [0, 2, 1, 0, 0]
+    assert torch.equal(free['row'], best['row']) and torch.equal(free['col'], best['col'])
+    torch.testing.assert_close(free['txy'], best['txy'])
+    # the regression targets are against the anchor each box now has
+    w, h = (boxes[2, 2] - boxes[2, 0]) * 4, (boxes[2, 3] - boxes[2, 1]) * 2
+    torch.testing.assert_close(free['twh'][2], torch.stack([torch.log(w / 2.0),
+                                                            torch.log(h / 0.5)]))
+    torch.testing.assert_close(free['twh'][[0, 3, 4]], best['twh'][[0, 3, 4]])
+    # one box has nothing to share
+    assert encode_targets(boxes[1:2], (2, 4), anchors, free=True)['anchor'].tolist() == [0]

@@ -27,6 +27,7 @@ def test_model_config_is_frozen():
     ({'lstm_input_kernel': -1}, 'lstm_input_kernel'),
     ({'lstm_deep_input_kernel': 4}, 'lstm_deep_input_kernel'),
     ({'lstm_deep_input_kernel': -3}, 'lstm_deep_input_kernel'),
+    ({'anchor_assignment': 'nearest'}, 'anchor_assignment'),
 ])
 def test_model_config_rejects_bad_values(change, message):
     with pytest.raises(ValueError, match=message):
@@ -60,6 +61,14 @@ def test_model_config_from_json_without_lstm_deep_input_kernel_means_lstm_kernel
     deep = MultitaskNet(tiny_config(lstm_deep_input_kernel=1)).intent.cells
     assert [c.input_conv.kernel_size for c in deep] == \
         [(3, 3)] + [(1, 1)] * (len(deep) - 1)
+
+
+def test_model_config_from_json_without_anchor_assignment_means_darknets():
+    text = tiny_config(anchor_assignment='free').to_json()
+    assert ModelConfig.from_json(text).anchor_assignment == 'free'
+    text = text.replace('"anchor_assignment": "free", ', '')
+    assert 'anchor_assignment' not in text
+    assert ModelConfig.from_json(text).anchor_assignment == 'best'
 
 
 def test_model_config_from_json_rejects_unknown_keys():

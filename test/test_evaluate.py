@@ -102,6 +102,7 @@ def test_eval_cli_json_and_layer_sweep(setup, capsys, tmp_path):
     assert code == 0
     data = json.loads(capsys.readouterr().out)
     assert [r['tap_layer'] for r in data['layers']] == [4, 5]
+    assert {r['anchor_assignment'] for r in data['layers']} == {'best'}
     assert (tmp_path / 'layer4_roc.png').is_file() and (tmp_path / 'layer5_eval.json').is_file()
     code = main(['eval', str(root), '--checkpoint', str(checkpoints[4]), '--layer', '5',
                  '--cache', str(cache)])

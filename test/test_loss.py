@@ -52,6 +52,35 @@ def test_intention_loss_is_cross_entropy_of_target_class():
     assert abs(loss.item() - (-torch.log_softmax(torch.tensor([0., 2.]), 0)[1]).item()) < 1e-6
 
 
+def _two_in_one_slot():
+    # two pedestrians of one shape in one cell of the 8x12 grid, and a third elsewhere
+    return [{'boxes': torch.tensor([[0.10, 0.10, 0.16, 0.40], [0.11, 0.12, 0.17, 0.42],
+                                    [0.60, 0.20, 0.65, 0.45]]),
+             'labels': torch.tensor([0, 0, 0]), 'intent': torch.tensor([1, 0, 1])}]
+
+
+def test_free_anchors_give_both_boxes_of_a_shared_slot_their_own_output():
+    targets = _two_in_one_slot()
+    shared = assign(targets, (8, 12), ANCHORS)
+    free = assign(targets, (8, 12), ANCHORS, free=True)
+    slot = [tuple(int(match[k][m]) for k in ('anchor', 'row', 'col')) for match in
+            (shared, free) for m in range(3)]
+    assert slot[0] == slot[1] and len(set(slot[3:])) == 3 and slot[3] == slot[0]
+    # the intention loss reads each pedestrian's own slot: the second's label 0 at its new one
+    logits = torch.zeros(1, 5, 2, 8, 12)
+    k, i, j = slot[4]
+    logits[0, k, :, i, j] = torch.tensor([3.0, 0.0])
+    loss, count = intention_loss(logits, targets, ANCHORS, free_anchors=True)
+    expected = (2 * torch.log(torch.tensor(2.0)) - torch.log_softmax(torch.tensor([3., 0.]), 0)[0])
+    assert count == 3
+    assert abs(loss.item() - expected.item() / 3) < 1e-6
+    # and the region loss trains three outputs as objects, not two
+    raw = torch.zeros(1, 45, 8, 12)
+    both = [region_loss(raw, targets, ANCHORS, RegionLossConfig(free_anchors=free))['noobj']
+            for free in (False, True)]
+    assert both[1] < both[0]
+
+
 def test_region_loss_falls_when_fitting_one_batch():
     torch.manual_seed(0)
     raw = torch.zeros(2, 45, 8, 12, requires_grad=True)

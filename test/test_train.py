@@ -9,8 +9,10 @@ import numpy as np
 from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
 from pedmtl_ros.data.frames import VideoTargets
 from pedmtl_ros.data.synthetic import generate, SynthConfig
+from pedmtl_ros.model.box_coding import encode_targets
 from pedmtl_ros.model.multitask import MultitaskNet
-from pedmtl_ros.train import _targets, learning_rate, rank_share, tap_keys, train, TrainConfig
+from pedmtl_ros.train import (_targets, assignment_order, learning_rate, rank_share, tap_keys,
+                              train, TrainConfig)
 import pytest
 import torch
 
@@ -274,6 +276,38 @@ def test_train_targets_drop_hidden_boxes_for_detection_only():
     assert torch.allclose(visible['boxes'], torch.tensor([[0.7, 0.2, 0.9, 0.6]]))
 
 
+def test_assignment_order_gives_visible_boxes_the_slots_their_detection_trains():
+    assert assignment_order([False, True, False, True]).tolist() == [0, 2, 1, 3]
+    # a hidden pedestrian first, in the same cell and shape as a visible one
+    boxes = np.array([[0.10, 0.10, 0.16, 0.40], [0.11, 0.12, 0.17, 0.42],
+                      [0.60, 0.20, 0.65, 0.45]], np.float32)
+    video = VideoTargets('set01', 'video_0001', 640, 360, {0: boxes}, {0: np.zeros(3, int)},
+                         {0: np.array([1, 0, 1])}, {0: np.ones(3)}, {0: ['h', 'a', 'b']},
+                         {0: np.array([True, False, False])})
+    anchors = ((1.0, 1.5), (2.0, 3.0), (3.0, 2.0), (0.5, 1.0), (4.0, 4.0))
+    detection = _targets(video, 0, False, visible_only=True)
+    intention = _targets(video, 0, False, visible_first=True)
+    assert intention['intent'].tolist() == [0, 1, 1]  # 'a', 'b', then the hidden 'h'
+    seen = encode_targets(detection['boxes'], (8, 12), anchors, free=True)
+    every = encode_targets(intention['boxes'], (8, 12), anchors, free=True)
+    for key in ('anchor', 'row', 'col'):
+        assert every[key][:2].tolist() == seen[key].tolist()
+    # in the annotations' order the hidden one would take the visible one's anchor
+    plain = encode_targets(_targets(video, 0, False)['boxes'], (8, 12), anchors, free=True)
+    assert plain['anchor'][1] != seen['anchor'][0]
+
+
+def test_train_anchor_assignment_is_recorded_with_the_weights_kept(tiny_set, tmp_path):
+    _, free, _ = _run(tiny_set, tmp_path, 'free', epochs=1, steps_per_epoch=2,
+                      anchor_assignment='free')
+    assert free['config'].anchor_assignment == 'free'
+    assert free['extra']['train_config']['anchor_assignment'] == 'free'
+    _, best, _ = _run(tiny_set, tmp_path, 'best', epochs=1, steps_per_epoch=2)
+    assert best['config'].anchor_assignment == 'best'  # the init checkpoint's
+    # the same start and batches, other targets
+    assert free['extra']['history'] != best['extra']['history']
+
+
 def test_learning_rate_cosine_decays_to_zero():
     cosine = TrainConfig(mode='detector', epochs=4, lr=0.01, schedule='cosine')
     assert learning_rate(cosine, 0) == pytest.approx(0.01)
@@ -302,3 +336,5 @@ def test_train_config_validates():
         TrainConfig(mode='detector', fps=7.0)
     with pytest.raises(ValueError, match='iou_weight must be >= 0'):
         TrainConfig(mode='detector', iou_weight=-1.0)
+    with pytest.raises(ValueError, match='anchor_assignment must be one of'):
+        TrainConfig(mode='detector', anchor_assignment='nearest')

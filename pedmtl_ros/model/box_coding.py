@@ -117,16 +117,22 @@ def generalized_iou(a, b):
     return inter / union - (hull - union) / hull
 
 
-def encode_targets(boxes, grid, anchors):
+def encode_targets(boxes, grid, anchors, free=False):
     """
     Find each ground-truth box's responsible cell and anchor, and its regression targets.
 
     The responsible cell holds the box centre; the responsible anchor has the best shape-only
-    IoU with the box (Darknet's ``bias_match``).
+    IoU with the box (Darknet's ``bias_match``). Two boxes of a frame may then share a cell
+    and anchor, one output for both. With ``free``, the boxes of one frame take their anchors
+    in turn, in the order given, and a box whose best anchor in its cell is taken gets the
+    best one still free there (the best again when all are taken), so that each can be
+    detected.
 
-    :param boxes: ``[M, 4]`` xyxy, normalised to [0, 1] by the image size
+    :param boxes: ``[M, 4]`` xyxy of one frame with ``free``, normalised to [0, 1] by the
+        image size
     :param grid: ``(H, W)``
     :param anchors: ``A`` pairs ``(w, h)`` in grid cells
+    :param free: resolve shared cells and anchors as above
     :returns: a dict with ``row``, ``col``, ``anchor`` ``[M]`` (long) and ``txy`` ``[M, 2]``
         (centre offsets in the cell, sigmoid space), ``twh`` ``[M, 2]`` (log scale vs anchor)
     """
@@ -142,9 +148,23 @@ def encode_targets(boxes, grid, anchors):
         torch.minimum(bh[:, None], anchor[None, :, 1])
     union = bw[:, None] * bh[:, None] + anchor[None, :, 0] * anchor[None, :, 1] - inter
     best = (inter / union).argmax(dim=1)
+    if free and boxes.shape[0] > 1:
+        best = _free_anchors(inter / union, row.long().tolist(), col.long().tolist())
     txy = torch.stack([cx - col, cy - row], dim=1).clamp(0, 1)
     twh = torch.stack([torch.log(bw / anchor[best, 0]), torch.log(bh / anchor[best, 1])], dim=1)
     return {'row': row.long(), 'col': col.long(), 'anchor': best, 'txy': txy, 'twh': twh}
+
+
+def _free_anchors(shape_iou, rows, cols):
+    # shape_iou: [M, A]; each box in turn takes its best anchor not yet taken in its cell
+    # stable: among equal IoUs the lower anchor first, as argmax picks it
+    ranked = shape_iou.argsort(dim=1, descending=True, stable=True).tolist()  # [M, A] ids
+    taken, chosen = set(), []
+    for order, row, col in zip(ranked, rows, cols):
+        anchor = next((k for k in order if (row, col, k) not in taken), order[0])
+        taken.add((row, col, anchor))
+        chosen.append(anchor)
+    return torch.tensor(chosen, dtype=torch.long, device=shape_iou.device)
 
 
 def shared_slots(boxes, grid, anchors):

@@ -4,7 +4,8 @@ Losses: the YOLOv2 region loss and the masked intention loss.
 Targets are one dict per image: ``boxes`` ``[M, 4]`` xyxy normalised to [0, 1], ``labels``
 ``[M]`` class ids and ``intent`` ``[M]`` (1 crossing, 0 not crossing, -1 unknown or not a
 pedestrian). Both losses assign a ground-truth box to the grid cell holding its centre and
-the anchor of best shape IoU (:func:`~pedmtl_ros.model.box_coding.encode_targets`), so the
+the anchor of best shape IoU (:func:`~pedmtl_ros.model.box_coding.encode_targets`; with the
+model's ``anchor_assignment`` ``free``, the best anchor still free in that cell), so the
 intention loss supervises exactly the ``(i, j, k)`` that association reads at inference.
 """
 
@@ -31,6 +32,9 @@ class RegionLossConfig:
     :param iou_scale: weight of ``1 - GIoU`` between each responsible prediction and its
         box, a box error that does not shrink with the box as the squared offsets in grid
         cells do (0: Darknet's loss)
+    :param free_anchors: give a box whose best anchor another box of its image has in the
+        same cell the best anchor still free there (the model's ``anchor_assignment`` is
+        ``free``; Darknet: ``False``, and both boxes train that one output)
     """
 
     object_scale: float = 5.0
@@ -40,15 +44,18 @@ class RegionLossConfig:
     thresh: float = 0.6
     rescore: bool = True
     iou_scale: float = 0.0
+    free_anchors: bool = False
 
 
-def assign(targets, grid, anchors):
+def assign(targets, grid, anchors, free=False):
     """
     Assign every ground-truth box to a responsible cell and anchor.
 
     :param targets: one dict per image (see the module docstring)
     :param grid: ``(H, W)``
     :param anchors: ``A`` pairs ``(w, h)`` in grid cells
+    :param free: resolve shared cells and anchors within each image, in its boxes' order
+        (:func:`~pedmtl_ros.model.box_coding.encode_targets`)
     :returns: a dict of flat tensors over all ``M`` boxes of the batch: ``image``, ``row``,
         ``col``, ``anchor``, ``label``, ``intent`` (long), ``txy``, ``twh`` ``[M, 2]`` and
         ``box`` ``[M, 4]``
@@ -58,7 +65,7 @@ def assign(targets, grid, anchors):
         boxes = target['boxes']
         if boxes.numel() == 0:
             continue
-        coded = encode_targets(boxes, grid, anchors)
+        coded = encode_targets(boxes, grid, anchors, free)
         coded['image'] = torch.full_like(coded['row'], index)
         coded['label'] = target['labels'].long()
         coded['intent'] = target.get('intent', torch.full_like(coded['row'], -1)).long()
@@ -94,7 +101,7 @@ def region_loss(raw, targets, anchors, config=RegionLossConfig()):
                 background[index] &= (iou.max(dim=1).values <= config.thresh).view(a, h, w)
     zero = raw.sum() * 0.0
     coord = giou = obj = cls = zero
-    match = assign(targets, (h, w), anchors)
+    match = assign(targets, (h, w), anchors, config.free_anchors)
     if match is not None:
         b, k, i, j = match['image'], match['anchor'], match['row'], match['col']
         background[b, k, i, j] = False
@@ -119,7 +126,7 @@ def region_loss(raw, targets, anchors, config=RegionLossConfig()):
              ('cls', cls))}
 
 
-def intention_loss(intent_logits, targets, anchors):
+def intention_loss(intent_logits, targets, anchors, free_anchors=False):
     """
     Compute the intention cross-entropy on the cells and anchors responsible for pedestrians.
 
@@ -129,11 +136,13 @@ def intention_loss(intent_logits, targets, anchors):
     :param intent_logits: ``[N, A, N_I, H, W]``
     :param targets: one dict per image (see the module docstring)
     :param anchors: ``A`` pairs ``(w, h)`` in grid cells
+    :param free_anchors: assign as :class:`RegionLossConfig` ``free_anchors`` (the region
+        loss's targets must list the image's boxes in the same order, first)
     :returns: ``(loss, count)``: the mean cross-entropy over supervised pedestrians (0 when
         there are none) and their number
     """
     n, a, _, h, w = intent_logits.shape
-    match = assign(targets, (h, w), anchors)
+    match = assign(targets, (h, w), anchors, free_anchors)
     if match is None or not (match['intent'] >= 0).any():
         return intent_logits.sum() * 0.0, 0
     known = match['intent'] >= 0
