@@ -1,6 +1,7 @@
 """Training: each mode learns on a tiny synthetic set; checkpoints reload; resume repeats."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -224,7 +225,10 @@ def test_train_ddp_ranks_share_uneven_batches_and_rank_0_writes(tiny_set, tmp_pa
                '--init', str(init), '--out', str(out), '--epochs', '2', '--batch', '2',
                '--steps-per-epoch', '5', '--val-samples', '5', '--lr', '3e-3',
                '--patience', '10', '--cache', str(cache)]
-    run = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
+    # torchrun's rendezvous files under tmp_path, not /tmp
+    env = dict(os.environ, TMPDIR=str(tmp_path))
+    run = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True,
+                         timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     assert run.stdout.count('best validation loss') == 1  # rank 0 alone reports
     last = load_checkpoint(out / 'last.safetensors')
