@@ -1,5 +1,6 @@
 """Evaluation: protocol windows, honest metrics, JSON keys, layer sweep."""
 
+from dataclasses import replace
 import json
 import math
 
@@ -13,7 +14,9 @@ from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.evaluate import (AP_IOUS, evaluate, format_result, HEIGHT_BINS,
                                  parse_layers)
 from pedmtl_ros.metrics import auc
+from pedmtl_ros.model.box_coding import encode_targets
 from pedmtl_ros.model.multitask import MultitaskNet
+from pedmtl_ros.train import assignment_order
 import pytest
 import torch
 
@@ -92,6 +95,44 @@ def test_evaluate_trivial_baseline_is_positive_rate(setup):
         auc(windows['labels'], windows['scores']) == pytest.approx(row['auc'])
     assert {(k[0], k[2]) for k in windows['keys']} == {
         (f'{videos[v].set_id}/{videos[v].video_id}', ped) for v, ped in pedestrians}
+
+
+def test_evaluate_reads_intention_where_the_anchor_assignment_puts_each_pedestrian(tmp_path):
+    # a crowded test video, so that pedestrians share cells and anchors
+    root, cache = tmp_path / 'crowd', tmp_path / 'cache'
+    generate(root, SynthConfig(videos=1, seconds=4.0, width=192, height=128, seed=29,
+                               sets=('set03',), pedestrians=(12, 14)))
+    torch.manual_seed(0)
+    model = MultitaskNet(tiny_config(tap_layer=4))
+    a = model.detector.num_anchors
+    with torch.no_grad():
+        # a crossing logit of k at anchor k: each window's score names the anchor it read
+        model.intent.out.weight.zero_()
+        model.intent.out.bias.copy_(torch.stack([torch.zeros(a), torch.arange(a * 1.0)],
+                                                1).flatten())
+    read = {}
+    for rule in ('best', 'free'):
+        model.config = replace(model.config, anchor_assignment=rule)
+        path = tmp_path / f'{rule}.safetensors'
+        save_checkpoint(path, model, fps=10.0)
+        result = evaluate(root, path, cache_dir=cache, progress=False)
+        assert result['anchor_assignment'] == rule
+        table = result['rows']['all peds']['windows']
+        read[rule] = [round(math.log(p / (1 - p))) for p in table['scores']]
+    dataset = pie.PieDataset(root)
+    videos = {f'{s}/{v}': video_targets(dataset, s, v) for s, v in split_videos(dataset, 'test')}
+    want = {'best': [], 'free': []}
+    for video, frame, ped in table['keys']:
+        targets = videos[video]
+        row = targets.ped_ids[frame].index(ped)
+        boxes = torch.from_numpy(targets.boxes[frame])
+        want['best'].append(int(encode_targets(boxes, model.detector.grid,
+                                               model.detector.anchors)['anchor'][row]))
+        order = assignment_order(targets.hidden[frame])
+        free = encode_targets(boxes[order], model.detector.grid, model.detector.anchors, True)
+        want['free'].append(int(free['anchor'][list(order).index(row)]))
+    assert read == want
+    assert read['best'] != read['free']  # the set has pedestrians that share a slot
 
 
 def test_eval_cli_json_and_layer_sweep(setup, capsys, tmp_path):
