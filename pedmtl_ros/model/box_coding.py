@@ -171,8 +171,10 @@ def shared_slots(boxes, grid, anchors):
     """
     Mark the boxes whose responsible cell and anchor another box of the frame also has.
 
-    The region loss has one target per (cell, anchor), so of boxes that share one only one
-    is trained as a positive: a property of the grid and the anchors, before any training.
+    Under Darknet's assignment such boxes have one output between them, and the region loss
+    trains it towards each: a property of the grid and the anchors, before any training
+    (:func:`encode_targets` with ``free`` gives them outputs of their own where the cell has
+    anchors left).
 
     :param boxes: ``[M, 4]`` xyxy of one frame, normalised to [0, 1] by the image size
     :param grid: ``(H, W)``
