@@ -181,20 +181,27 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
               'rows': {}}
     anchors = model.detector.anchors
     free = model.config.anchor_assignment == 'free'
+    slots = {}  # (video, frame): each box's (anchor, row, col), in the annotations' order
+
+    def frame_slots(v, f):
+        # the cells and anchors training gave the frame's boxes (with ``best`` each box's
+        # own, whatever the others), once a frame: both rows and every pedestrian read them
+        if (v, f) not in slots:
+            video = videos[v]
+            order = assignment_order(video.hidden[f])
+            coded = encode_targets(torch.from_numpy(video.boxes[f][order]),
+                                   model.detector.grid, anchors, free)
+            found = torch.stack([coded['anchor'], coded['row'], coded['col']], 1).tolist()
+            slots[(v, f)] = [None] * len(order)
+            for index, slot in zip(order.tolist(), found):
+                slots[(v, f)][index] = slot
+        return slots[(v, f)]
+
     for name, windows in rows.items():
         labels, scores, groups = [], [], []
         for v, f, ped_id, label in windows:
-            video = videos[v]
-            row = video.ped_ids[f].index(ped_id)
-            if free:  # the cell and anchor training gave it among the frame's boxes
-                order = assignment_order(video.hidden[f])
-                boxes = torch.from_numpy(np.array(video.boxes[f][order]))
-                at = int(np.flatnonzero(order == row)[0])
-            else:  # Darknet's: its own best anchor, whatever the other boxes
-                boxes, at = torch.from_numpy(video.boxes[f][row:row + 1]), 0
-            coded = encode_targets(boxes, model.detector.grid, anchors, free)
-            p = probs[(v, f)]
-            scores.append(float(p[coded['anchor'][at], coded['row'][at], coded['col'][at]]))
+            k, i, j = frame_slots(v, f)[videos[v].ped_ids[f].index(ped_id)]
+            scores.append(float(probs[(v, f)][k, i, j]))
             labels.append(label)
             groups.append((v, ped_id))
         metrics = binary_metrics(labels, scores, groups=groups)
