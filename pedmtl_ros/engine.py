@@ -22,6 +22,7 @@ import warnings
 
 from pedmtl_ros.config import INTENT_CROSSING, INTENT_NOT_CROSSING, INTENT_UNKNOWN
 from pedmtl_ros.inference import detections_from_raw, preprocess, resolve_device
+from pedmtl_ros.model import onednn
 from pedmtl_ros.model.multitask import associate, intention_probs
 import torch
 
@@ -44,6 +45,21 @@ def detector_dtype(precision):
     if precision not in PRECISIONS:
         raise ValueError(f'precision must be one of {sorted(PRECISIONS)}, got {precision!r}')
     return PRECISIONS[precision]
+
+
+def check_precision(dtype, device):
+    """
+    Refuse a detector arithmetic this machine cannot run.
+
+    :param dtype: ``torch.float32`` or ``torch.bfloat16`` (:func:`detector_dtype`)
+    :param device: where the detector runs
+    :raises ValueError: for bfloat16 on a CPU where oneDNN has no bfloat16 path
+        (:func:`~pedmtl_ros.model.onednn.bf16_supported`)
+    """
+    if (dtype == torch.bfloat16 and torch.device(device).type == 'cpu' and
+            not onednn.bf16_supported()):
+        raise ValueError("precision 'bf16' needs a CPU on which oneDNN runs bfloat16 (AVX-512 "
+                         'BW/VL/DQ, AVX-NE-CONVERT or AMX), and this one has none: use fp32')
 
 
 def background_thread(threads, nice=BACKGROUND_NICE):
@@ -85,8 +101,10 @@ def prepare_detector(detector, dtype, input_shape, device):
     :param input_shape: ``(N, 3, H, W)`` of the images it will see
     :param device: where it is
     :returns: the number of convolutions packed
+    :raises ValueError: for a dtype this machine cannot run (:func:`check_precision`)
     """
     from pedmtl_ros.model.darknet import fuse_batchnorm, pack_convolutions
+    check_precision(dtype, device)
     fuse_batchnorm(detector)
     detector.to(memory_format=torch.channels_last)
     detector.to(dtype)
@@ -308,11 +326,12 @@ class StreamingEngine:
             them
         :param precision: with ``optimize``, the detector's arithmetic: ``fp32`` (the
             reference) or ``bf16`` (its convolutions in bfloat16, packed the same way: about
-            1.5 times as fast on this project's CPU, which has AMX, and slower on one without;
-            the ConvLSTM stays float32, and the detections differ from the reference by
-            bfloat16's rounding)
-        :raises ValueError: for a bad device, threshold or precision, or ``lookahead`` or
-            ``bf16`` without ``optimize``
+            1.5 times as fast on this project's CPU, which has AMX, and refused on a CPU where
+            oneDNN has no bfloat16 path; the ConvLSTM stays float32, and the detections differ
+            from the reference by bfloat16's rounding)
+        :raises ValueError: for a bad device, threshold or precision, ``lookahead`` or
+            ``bf16`` without ``optimize``, or ``bf16`` on a CPU without it
+            (:func:`check_precision`)
         """
         if not 0.0 <= intent_threshold <= 1.0:
             raise ValueError(f'intent_threshold must lie in [0, 1], got {intent_threshold}')
@@ -324,6 +343,7 @@ class StreamingEngine:
                              'is float32)')
         self.precision = precision
         self.device = resolve_device(device)
+        check_precision(self.dtype, self.device)
         model = model.to(self.device).eval()
         self.packed_layers = self.packed_intent_layers = 0
         if optimize:

@@ -34,6 +34,7 @@ from pedmtl_ros.data.frames import (detection_samples, frame_step, FrameCache, s
                                     video_targets, window_frames, window_samples)
 from pedmtl_ros.engine import prepare_detector
 from pedmtl_ros.errors import InputError
+from pedmtl_ros.model import onednn
 from pedmtl_ros.model.convlstm import transfer_head
 from pedmtl_ros.model.loss import intention_loss, region_loss, RegionLossConfig
 from pedmtl_ros.model.multitask import MultitaskNet
@@ -93,7 +94,9 @@ class TrainConfig:
     :param device: ``cpu`` or ``cuda``
     :param amp: bfloat16 autocast on the CPU as well (on CUDA it is always on): the
         convolutions run on the matrix units of CPUs that have them (AMX), and the edge16
-        detector's step takes about 0.6 of its float32 time on this project's CPU
+        detector's step takes about 0.6 of its float32 time on this project's CPU; a CPU
+        without AMX or AVX-512 BF16 emulates bfloat16 (about 8 times the float32 step on one
+        with AVX2 alone), and the run warns of it
     :param cache_dir: where decoded frames are cached
     """
 
@@ -397,6 +400,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         # a Darknet cfg may hold a layer no output reads: its parameters get no gradient
         net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
     use_amp = device.type == 'cuda' or config.amp
+    if rank == 0 and config.amp and device.type == 'cpu' and not onednn.bf16_native():
+        log('warning: --amp on a CPU without AMX or AVX-512 BF16: bfloat16 is emulated here '
+            'and slower than float32')
     anchors = model.detector.anchors
     free = model.config.anchor_assignment == 'free'
     box_loss = RegionLossConfig(iou_scale=config.iou_weight, free_anchors=free)

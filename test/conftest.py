@@ -3,10 +3,15 @@
 from pathlib import Path
 
 from pedmtl_ros.config import ModelConfig
+from pedmtl_ros.model.onednn import bf16_supported
 import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
+# the detector in bfloat16 (precision bf16) needs oneDNN's bfloat16 path: AVX-512 or AMX, not
+# AVX2 alone; where it is missing, the tests of the refusal run instead
+needs_bf16 = pytest.mark.skipif(not bf16_supported(),
+                                reason='no oneDNN bfloat16 on this CPU (AVX-512 or AMX)')
 SHARED = REPO.parent / 'shared'
 DARKNET_CFGS = SHARED / 'data' / 'darknet'
 

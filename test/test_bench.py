@@ -2,7 +2,7 @@
 
 import json
 
-from conftest import tiny_config
+from conftest import needs_bf16, tiny_config
 import numpy as np
 from pedmtl_ros.bench import (count_flops, format_stages, format_table, run_bench, scene_region,
                               write_plot)
@@ -130,15 +130,33 @@ def test_bench_cli_json(tmp_path, capsys):
                                             'single_shot_ms', 'single_shot_p95_ms']
     assert data['malloc_pinned'] is True  # glibc here: the node's thresholds, as in the node
     assert data['precision'] == 'fp32'
-    # the bf16 engines run every variant too (their detections near the float32 ones: the
-    # scene's count is checked in each variant)
-    code = main(['bench', '--checkpoint', str(_checkpoint(tmp_path)), '--peds', '1',
+    assert main(['bench', '--peds', 'a,b']) == 2
+
+
+def _bench_bf16(tmp_path):
+    return main(['bench', '--checkpoint', str(_checkpoint(tmp_path)), '--peds', '1',
                  '--repeats', '1', '--warmup', '0', '--vgg-divisor', '16', '--json',
                  '--precision', 'bf16'])
-    assert code == 0
+
+
+@needs_bf16
+def test_bench_cli_bf16_runs_every_variant(tmp_path, capsys):
+    # the bf16 engines run every variant too (their detections near the float32 ones: the
+    # scene's count is checked in each variant)
+    assert _bench_bf16(tmp_path) == 0
     data = json.loads(capsys.readouterr().out)
     assert data['precision'] == 'bf16' and data['results'][0]['detector_optimized_ms'] > 0
-    assert main(['bench', '--peds', 'a,b']) == 2
+
+
+def test_bench_cli_bf16_without_onednn_bfloat16_stops_with_one_line(tmp_path, capsys,
+                                                                    monkeypatch):
+    from pedmtl_ros.model import onednn
+    monkeypatch.setattr(onednn, 'bf16_supported', lambda: False)
+    assert _bench_bf16(tmp_path) == 2
+    out, err = capsys.readouterr()
+    assert out == ''
+    assert err.startswith("pedmtl: error: precision 'bf16' needs a CPU on which oneDNN runs "
+                          'bfloat16') and err.count('\n') == 1
 
 
 def test_scene_region_holds_count_separate_pedestrians():

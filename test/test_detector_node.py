@@ -5,6 +5,7 @@ import os
 import re
 import signal
 
+from conftest import needs_bf16
 import numpy as np
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.engine import StreamingEngine
@@ -279,11 +280,19 @@ def test_spin_until_shutdown_takes_a_racing_shutdown_as_the_end():
         spin_until_shutdown(None, raising(ValueError('x')), ok=lambda: False)
 
 
-def _startup_failure(domain, *params):
+# the installed node's entry point on a CPU where oneDNN has no bfloat16 (AVX2 alone)
+WITHOUT_BF16 = ('import sys; from pedmtl_ros.model import onednn; '
+                'onednn.bf16_supported = lambda: False; '
+                'from pedmtl_ros.ros.detector_node import main; sys.exit(main())')
+
+
+def _startup_failure(domain, *params, without_bf16=False):
     # the node started with these NAME:=VALUE parameters: its exit code and stderr lines
     from ros_harness import ros_env
     import subprocess
-    args = [str(NODE), '--ros-args']
+    import sys
+    node = [sys.executable, '-c', WITHOUT_BF16] if without_bf16 else [str(NODE)]
+    args = node + ['--ros-args']
     for param in params:
         args += ['-p', param]
     run = subprocess.run(args, env=ros_env(domain), capture_output=True, text=True, timeout=60)
@@ -327,6 +336,7 @@ def test_detector_node_runs_all_its_torch_work_on_the_worker_thread(checkpoint, 
     assert {thread for _, thread in calls} == {'pedmtl-worker'}
 
 
+@needs_bf16
 def test_detector_node_runs_its_detector_in_bf16_when_asked(run):
     _, harness, log = run(precision='bf16')
     stamps = [700.0 + i / FPS for i in range(SEQ + 1)]
@@ -343,6 +353,13 @@ def test_detector_node_bf16_without_optimize_stops_with_one_line(checkpoint):
                             'precision:=bf16') == (
         2, ["detector_node: error: precision 'bf16' needs optimize=True (the reference path "
             'is float32)'])
+
+
+def test_detector_node_bf16_without_onednn_bfloat16_stops_with_one_line(checkpoint):
+    assert _startup_failure(97, f'checkpoint:={checkpoint}', 'precision:=bf16',
+                            without_bf16=True) == (
+        2, ["detector_node: error: precision 'bf16' needs a CPU on which oneDNN runs bfloat16 "
+            '(AVX-512 BW/VL/DQ, AVX-NE-CONVERT or AMX), and this one has none: use fp32'])
 
 
 def test_detector_node_diagnostics_report_stale_input(run):

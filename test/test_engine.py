@@ -1,10 +1,11 @@
 """The streaming engine: ring-buffer order, unknown intention, parallel heads."""
 
+import copy
 import math
 import os
 import threading
 
-from conftest import randomize_bn, tiny_config
+from conftest import needs_bf16, randomize_bn, tiny_config
 import numpy as np
 from pedmtl_ros.config import INTENT_UNKNOWN
 from pedmtl_ros.engine import BACKGROUND_NICE, background_thread, FeatureRing, pin_malloc, \
@@ -262,6 +263,7 @@ def test_engine_optimized_path_equals_reference(tiny_model, overrides):
     assert any(getattr(layer, 'bn', None) is not None for layer in tiny_model.modules())
 
 
+@needs_bf16
 def test_engine_bf16_detector_stays_within_its_rounding_of_the_reference(tiny_model):
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000}
     with StreamingEngine(tiny_model, **kwargs) as ref, \
@@ -299,6 +301,24 @@ def test_engine_rejects_an_unknown_precision_and_bf16_unoptimized(tiny_model):
         StreamingEngine(tiny_model, optimize=True, precision='fp16')
     with pytest.raises(ValueError, match="precision 'bf16' needs optimize=True"):
         StreamingEngine(tiny_model, precision='bf16')
+
+
+def test_engine_refuses_bf16_on_a_cpu_without_onednn_bfloat16(tiny_model, monkeypatch):
+    from pedmtl_ros.engine import prepare_detector
+    from pedmtl_ros.model import onednn
+    monkeypatch.setattr(onednn, 'bf16_supported', lambda: False)
+    message = "precision 'bf16' needs a CPU on which oneDNN runs bfloat16"
+    with pytest.raises(ValueError, match=message):
+        StreamingEngine(tiny_model, optimize=True, precision='bf16')
+    detector = copy.deepcopy(tiny_model.detector).eval()
+    before = {k: v.clone() for k, v in detector.state_dict().items()}
+    with pytest.raises(ValueError, match=message):
+        prepare_detector(detector, torch.bfloat16, (1, 3, 64, 96), 'cpu')
+    after = detector.state_dict()  # refused before anything was folded or cast
+    assert before.keys() == after.keys()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    with StreamingEngine(tiny_model, optimize=True) as fast:  # float32 is unaffected
+        assert fast.precision == 'fp32'
 
 
 @pytest.mark.parametrize('overrides', [{}, {'lstm_input_kernel': 1, 'lstm_deep_input_kernel': 1}])

@@ -4,7 +4,7 @@ from dataclasses import replace
 import json
 import math
 
-from conftest import tiny_config
+from conftest import needs_bf16, tiny_config
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.cli import main
 from pedmtl_ros.data import pie
@@ -173,6 +173,7 @@ def test_eval_cli_nms_threshold_is_recorded_and_checked(setup, capsys):
     assert '--nms must lie in [0, 1], got 1.5' in capsys.readouterr().err
 
 
+@needs_bf16
 def test_eval_cli_precision_bf16_scores_as_fp32_within_its_rounding(setup, capsys):
     root, checkpoints, cache = setup
     args = ['eval', str(root), '--checkpoint', str(checkpoints[4]), '--json', '--cache',
@@ -189,6 +190,19 @@ def test_eval_cli_precision_bf16_scores_as_fp32_within_its_rounding(setup, capsy
     with pytest.raises(SystemExit):
         main(args + ['--precision', 'fp16'])
     assert "invalid choice: 'fp16'" in capsys.readouterr().err
+
+
+def test_eval_cli_precision_bf16_without_onednn_bfloat16_stops_with_one_line(setup, capsys,
+                                                                             monkeypatch):
+    from pedmtl_ros.model import onednn
+    root, checkpoints, cache = setup
+    monkeypatch.setattr(onednn, 'bf16_supported', lambda: False)
+    assert main(['eval', str(root), '--checkpoint', str(checkpoints[4]), '--json', '--cache',
+                 str(cache), '--precision', 'bf16']) == 2
+    out, err = capsys.readouterr()
+    assert out == ''
+    assert err.startswith("pedmtl: error: precision 'bf16' needs a CPU on which oneDNN runs "
+                          'bfloat16') and err.count('\n') == 1
 
 
 def test_parse_layers():

@@ -1,6 +1,6 @@
 """Convolutions prepacked for oneDNN."""
 
-from pedmtl_ros.model.onednn import can_pack, PackedConv2d
+from pedmtl_ros.model.onednn import bf16_native, bf16_supported, can_pack, PackedConv2d
 import pytest
 import torch
 
@@ -36,8 +36,30 @@ def test_packed_conv2d_refuses_weights_it_cannot_pack():
 
 def test_can_pack_needs_onednn_on_the_cpu_in_float32_or_bfloat16():
     available = torch.backends.mkldnn.is_available()
-    assert can_pack('cpu', torch.float32) == can_pack('cpu', torch.bfloat16) == available
+    assert can_pack('cpu', torch.float32) == available
+    assert can_pack('cpu', torch.bfloat16) == (available and bf16_supported())
     assert not can_pack('cpu', torch.float64)
     assert not can_pack('cuda', torch.float32)
     with torch.backends.mkldnn.flags(enabled=False):
         assert not can_pack('cpu', torch.float32)
+
+
+@needs_onednn
+def test_bf16_supported_follows_onednn_and_gates_bf16_packing(monkeypatch):
+    for answer in (False, True):
+        monkeypatch.setattr(torch.ops.mkldnn, '_is_mkldnn_bf16_supported', lambda: answer)
+        assert bf16_supported() is answer
+        assert can_pack('cpu', torch.bfloat16) is answer
+        assert can_pack('cpu', torch.float32)  # float32 packs either way
+    monkeypatch.delattr(torch.ops.mkldnn, '_is_mkldnn_bf16_supported')
+    assert bf16_supported() is False  # a torch without the query: no bfloat16 packing
+
+
+def test_bf16_native_needs_amx_or_avx512_bf16(monkeypatch):
+    for amx, avx512 in ((False, False), (True, False), (False, True)):
+        monkeypatch.setattr(torch.cpu, '_is_amx_tile_supported', lambda: amx)
+        monkeypatch.setattr(torch.cpu, '_is_avx512_bf16_supported', lambda: avx512)
+        assert bf16_native() is (amx or avx512)
+    monkeypatch.delattr(torch.cpu, '_is_amx_tile_supported')
+    monkeypatch.delattr(torch.cpu, '_is_avx512_bf16_supported')
+    assert bf16_native() is False

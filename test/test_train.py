@@ -67,6 +67,18 @@ def test_train_amp_on_the_cpu_learns_in_bfloat16_and_records_it(tiny_set, tmp_pa
     assert history != fp32['extra']['history']
 
 
+def test_train_amp_warns_on_a_cpu_that_emulates_bfloat16(tiny_set, tmp_path, monkeypatch):
+    from pedmtl_ros.model import onednn
+    warned = {}
+    for native in (False, True):
+        monkeypatch.setattr(onednn, 'bf16_native', lambda: native)
+        _, _, logs = _run(tiny_set, tmp_path, f'amp-{native}', amp=True, epochs=1,
+                          steps_per_epoch=1, val_samples=2)
+        warned[native] = [line for line in logs if line.startswith('warning: --amp')]
+    assert warned == {False: ['warning: --amp on a CPU without AMX or AVX-512 BF16: bfloat16 '
+                              'is emulated here and slower than float32'], True: []}
+
+
 def test_train_auxiliary_keeps_detector_frozen(tiny_set, tmp_path):
     _, init, _ = tiny_set
     _, last, _ = _run(tiny_set, tmp_path, 'aux', mode='auxiliary', epochs=2)

@@ -15,6 +15,34 @@ from torch import nn
 PACKED_DTYPES = (torch.float32, torch.bfloat16)
 
 
+def bf16_supported():
+    """
+    Tell whether oneDNN has a bfloat16 path on this CPU.
+
+    It needs AVX-512 (BW, VL and DQ), AVX-NE-CONVERT or AMX. On a CPU with AVX2 alone, such
+    as the AMD EPYC of RESULTS.md's session 26, reordering a bfloat16 weight for oneDNN fails.
+
+    :returns: ``torch.ops.mkldnn._is_mkldnn_bf16_supported()``, ``False`` where oneDNN or that
+        query is missing
+    """
+    query = getattr(torch.ops.mkldnn, '_is_mkldnn_bf16_supported', None)
+    return bool(torch.backends.mkldnn.is_available() and query is not None and query())
+
+
+def bf16_native():
+    """
+    Tell whether this CPU has bfloat16 arithmetic units (AMX or AVX-512 BF16).
+
+    Without them, bfloat16 arithmetic (``torch.autocast`` on the CPU among it) is emulated, and
+    slower than float32: an edge16 detector training step took about 8 times as long on a CPU
+    with AVX2 alone (RESULTS.md, session 26).
+
+    :returns: ``True`` where ``torch.cpu`` reports AMX tiles or AVX-512 BF16
+    """
+    checks = ('_is_amx_tile_supported', '_is_avx512_bf16_supported')
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in checks)
+
+
 def can_pack(device, dtype):
     """
     Tell whether convolutions of this device and dtype can be packed here.
@@ -22,11 +50,12 @@ def can_pack(device, dtype):
     :param device: the weights' device
     :param dtype: the weights' dtype
     :returns: ``True`` with oneDNN available and on (``torch.backends.mkldnn``), on the CPU, in
-        float32 or bfloat16
+        float32, or in bfloat16 where oneDNN has a bfloat16 path (:func:`bf16_supported`)
     """
     mkldnn = torch.backends.mkldnn
     return bool(mkldnn.is_available() and mkldnn.enabled and
                 torch.device(device).type == 'cpu' and dtype in PACKED_DTYPES and
+                (dtype != torch.bfloat16 or bf16_supported()) and
                 hasattr(torch.ops.mkldnn, '_convolution_pointwise') and
                 hasattr(torch.ops.mkldnn, '_reorder_convolution_weight'))
 

@@ -98,7 +98,8 @@ PARAMETERS = {
                  None),
     'precision': ('fp32', 'with optimize: the detector arithmetic, fp32 (the reference) or bf16 '
                           '(bfloat16, on the matrix units of CPUs with AMX: about 40% less '
-                          'time a frame there, slower without; detections within its rounding)',
+                          'time a frame there; refused at startup where oneDNN has no '
+                          'bfloat16; detections within its rounding)',
                   ('fp32', 'bf16')),
     'lookahead': (True, "with optimize: once a frame is out, run the next window's first "
                         'T - 1 ConvLSTM steps in the background, so a frame waits for one step '
