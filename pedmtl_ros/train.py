@@ -95,7 +95,7 @@ class TrainConfig:
     :param amp: bfloat16 autocast on the CPU as well (on CUDA it is always on): the
         convolutions run on the matrix units of CPUs that have them (AMX), and the edge16
         detector's step takes about 0.6 of its float32 time on this project's CPU; a CPU
-        without AMX or AVX-512 BF16 emulates bfloat16 (about 8 times the float32 step on one
+        without AMX or AVX-512 BF16 emulates bfloat16 (7–8 times the float32 step on one
         with AVX2 alone), and the run warns of it
     :param cache_dir: where decoded frames are cached
     """

@@ -34,7 +34,7 @@ def bf16_native():
     Tell whether this CPU has bfloat16 arithmetic units (AMX or AVX-512 BF16).
 
     Without them, bfloat16 arithmetic (``torch.autocast`` on the CPU among it) is emulated, and
-    slower than float32: an edge16 detector training step took about 8 times as long on a CPU
+    slower than float32: an edge16 detector training step took 7–8 times as long on a CPU
     with AVX2 alone (RESULTS.md, session 26).
 
     :returns: ``True`` where ``torch.cpu`` reports AMX tiles or AVX-512 BF16
