@@ -331,7 +331,7 @@ class StreamingEngine:
             from the reference by bfloat16's rounding)
         :raises ValueError: for a bad device, threshold or precision, ``lookahead`` or
             ``bf16`` without ``optimize``, or ``bf16`` on a CPU without it
-            (:func:`check_precision`)
+            (:func:`prepare_detector` checks it)
         """
         if not 0.0 <= intent_threshold <= 1.0:
             raise ValueError(f'intent_threshold must lie in [0, 1], got {intent_threshold}')
@@ -343,7 +343,6 @@ class StreamingEngine:
                              'is float32)')
         self.precision = precision
         self.device = resolve_device(device)
-        check_precision(self.dtype, self.device)
         model = model.to(self.device).eval()
         self.packed_layers = self.packed_intent_layers = 0
         if optimize:
