@@ -35,11 +35,11 @@
     cy: 573.5538287373604
     # frames per second sampled by stamp; 0 = the training rate of the checkpoint (other rates change what the window means)
     processing_rate: 0.0
-    # fold batch norm into the convs, run the detector channels-last (on the CPU through oneDNN, its weights prepacked once and the leaky ReLU fused; the startup log gives the count) and the ConvLSTM's convolutions (its cells' and its readout) prepacked the same way (without oneDNN: the ConvLSTM in the layout warm-up timed faster) with each cell's tanh run as a sigmoid, and compute the first ConvLSTM projection of each frame once (equal to the reference within 1e-4)
+    # fold batch norm into the convs, run the detector channels-last (on the CPU through oneDNN, its weights prepacked once and the leaky ReLU fused; the startup log gives the count) and the ConvLSTM's convolutions (its cells' and its readout) prepacked the same way (without oneDNN: the ConvLSTM in the layout warm-up timed faster) with each cell's tanh run as a sigmoid, and compute the first ConvLSTM projection of each frame once, and advance the windows under way a step each per frame, in batches, instead of recomputing the frame's window (equal to the reference within 1e-4)
     optimize: true
     # with optimize: the detector arithmetic, fp32 (the reference) or bf16 (bfloat16, on the matrix units of CPUs with AMX: about 40% less time a frame there; refused at startup where oneDNN has no bfloat16; detections within its rounding)
     precision: 'fp32'
-    # with optimize: once a frame is out, run the next window's first T - 1 ConvLSTM steps in the background, so a frame waits for one step (the same arithmetic; the work moves into the idle time between frames); a frame that comes while they have long to run runs its trunk beside them
+    # with optimize: once a frame is out, run the steps of the windows under way in the background, so a frame waits for one step (the same arithmetic; the work moves into the idle time between frames); a frame that comes while they have long to run runs its trunk beside them
     lookahead: true
     # decode a compressed JPEG at 1/2, 1/4 or 1/8 of its size where that still covers the network input (faster for large images; boxes stay in its own pixels)
     reduced_decode: true

@@ -11,10 +11,12 @@ for each pedestrian count:
   two threads, then association of ``peds`` pedestrians;
 - **single shot, serial heads**: the same engine with the heads one after the other;
 - **single shot, optimized**: batch norm folded, each frame's first ConvLSTM projection kept in
-  a ring instead of recomputed for the whole window;
-- **single shot, lookahead**: the optimized engine that runs the next window's first ``T - 1``
-  ConvLSTM steps in the background once a frame's result is out (``lookahead``), with its
-  heads in parallel or in series as its warm-up chose and its frames recheck
+  a ring instead of recomputed for the whole window, and the windows under way advanced a
+  step each per frame, in batches, instead of the frame's window recomputed; its heads in
+  parallel or in series as its warm-up chose and its frames recheck (``optimized_heads``);
+- **single shot, lookahead**: the optimized engine that runs the steps of the windows under
+  way in the background once a frame's result is out (``lookahead``), with its
+  heads in parallel or in series the same way
   (``lookahead_heads``), and its ConvLSTM cells packed for oneDNN, or where they cannot be,
   NCHW or channels-last, the same way (``intent_layout``, for the optimized engine too). Its
   time is
@@ -205,8 +207,8 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
                                 lookahead=True, precision=precision)
     # as the node runs it: heads in parallel or in series and the ConvLSTM NCHW or
     # channels-last, whichever warm-up timed faster (the optimized engine chooses its layout)
-    heads = lookahead.warm_up(choose_heads=True, choose_layout=True)
-    optimized.warm_up(choose_layout=True)
+    heads = {'single_shot_lookahead': lookahead.warm_up(choose_heads=True, choose_layout=True),
+             'single_shot_optimized': optimized.warm_up(choose_heads=True, choose_layout=True)}
     engines = (parallel, serial, optimized, lookahead)
     # the detectors alone see the row's pedestrians too: they decode and suppress as many
     detector_plain = _SceneDetector(model.detector)
@@ -344,8 +346,11 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             'threads': torch.get_num_threads(), 'repeats': repeats,
             'sequential_backbone': sequential.name, 'results': results,
             'vgg16_crop_ms': crop_ms, 'stream_fps': throughput,
-            'lookahead_heads': dict(heads, parallel=heads['parallel_ms'] <= heads['serial_ms'],
-                                    parallel_at_end=lookahead.heads_parallel),
+            **{f'{name}_heads': dict(heads[f'single_shot_{name}'],
+                                     parallel=(heads[f'single_shot_{name}']['parallel_ms'] <=
+                                               heads[f'single_shot_{name}']['serial_ms']),
+                                     parallel_at_end=engine.heads_parallel)
+               for name, engine in (('optimized', optimized), ('lookahead', lookahead))},
             'intent_layout': {name: dict(engine.layout_ms or {}, layout=engine.intent_layout)
                               for name, engine in (('single_shot_optimized', optimized),
                                                    ('single_shot_lookahead', lookahead))},
@@ -402,11 +407,12 @@ def format_table(result):
         lines.append(f'back to back (median of {blocks} blocks of {stream["frames"]} frames): '
                      f'optimized single shot {stream["single_shot_optimized"]:.1f} fps, '
                      f'lookahead {stream["single_shot_lookahead"]:.1f} fps')
-    heads = result.get('lookahead_heads')
-    if heads:
-        lines.append(f'lookahead heads {"in parallel" if heads["parallel"] else "in series"} '
-                     f'after warm-up (the heads {heads["parallel_ms"]:.1f} ms a frame in '
-                     f'parallel, {heads["serial_ms"]:.1f} in series)')
+    for name in ('optimized', 'lookahead'):
+        heads = result.get(f'{name}_heads')
+        if heads:
+            lines.append(f'{name} heads {"in parallel" if heads["parallel"] else "in series"} '
+                         f'after warm-up (the heads {heads["parallel_ms"]:.1f} ms a frame in '
+                         f'parallel, {heads["serial_ms"]:.1f} in series)')
     layouts = result.get('intent_layout')
     if layouts:
         shown = {'nchw': 'NCHW', 'channels_last': 'channels-last',

@@ -5,9 +5,10 @@ Per frame the shared trunk runs once, up to the tapped conv layer. Its output en
 ``T``-frame ring buffer kept on the compute device. Then the rest of the detector and the
 ConvLSTM head over the buffered window run in two threads at once, and each detected
 pedestrian takes the intention of its own grid cell and anchor. Until ``T`` frames are
-buffered, intention is unknown. With ``lookahead`` the window's first ``T - 1`` steps run in
-a background thread between frames, and :meth:`StreamingEngine.warm_up` may put the two
-heads one after the other, since a frame's intention is then one step. No ROS here.
+buffered, intention is unknown. Optimized, the engine keeps the windows under way
+(:class:`RollingWindows`): each frame ends one window with a last step and advances the
+other ``T - 1`` by one step together, in batches. With ``lookahead`` that batched step runs
+in a background thread between frames, so a frame waits for one step. No ROS here.
 """
 
 from concurrent.futures import ThreadPoolExecutor, wait as futures_wait
@@ -28,6 +29,7 @@ import torch
 
 COST_RATE = 0.2  # how fast the running means of stage times follow the last frames
 RECHECK_EVERY = 50  # after warm_up(choose_heads=True), every 50th frame runs the other heads
+ROLL_BATCH = 7  # windows per batched step of RollingWindows (BENCHMARKS.md, session 27)
 BACKGROUND_NICE = 19  # the steps ahead's thread: the lowest priority, it yields to every other
 # the detector's arithmetic: float32 (the reference), or bfloat16, which oneDNN runs on the
 # matrix units of CPUs that have them (AMX) and which is not equal to the reference
@@ -248,6 +250,115 @@ class FeatureRing:
         self.next = 0
 
 
+class RollingWindows:
+    """
+    The ConvLSTM windows under way in a stream of frames, each advanced a step per frame.
+
+    A window of ``T`` frames ending at frame ``e`` starts at frame ``e - T + 1``, so each
+    frame is in ``T`` windows. The one it ends takes its last step alone (:meth:`finish`);
+    the other ``T - 1``, the newest starting from zero state in the slot the finished one
+    left, take theirs together (:meth:`roll`), in batches of ``batch`` windows, each batch
+    one convolution per layer and step. Recomputing a window from zero state at every frame
+    costs the same ``T`` steps, but as ``T`` convolutions at batch 1 in a row per layer,
+    which keep the CPU's vector units less busy: on a CPU with AVX2 alone the steps of
+    ``T - 1`` windows took a quarter to a third less time in batches of 7 than one window
+    after another (BENCHMARKS.md, session 27). Each window's arithmetic is that of
+    :meth:`~pedmtl_ros.model.convlstm.ConvLSTMHead.advance` over it from zero state, within
+    float rounding. Call it under ``torch.inference_mode``: the slots are zeroed in place.
+    """
+
+    def __init__(self, head, length, batch=ROLL_BATCH, memory_format=torch.contiguous_format):
+        """
+        Set up empty windows.
+
+        :param head: the :class:`~pedmtl_ros.model.convlstm.ConvLSTMHead`
+        :param length: ``T``, frames per window
+        :param batch: windows per batched step
+        :param memory_format: the layout of the zero states (``torch.channels_last`` where the
+            head's maps are)
+        :raises ValueError: for a length below 2 or a batch below 1
+        """
+        if length < 2:
+            raise ValueError(f'rolling windows need a length of at least 2, got {length}')
+        if batch < 1:
+            raise ValueError(f'batch must be >= 1, got {batch}')
+        self.head = head
+        self.slots = length - 1  # windows under way between frames
+        self.batch = batch
+        self.memory_format = memory_format
+        self.reset()
+
+    def reset(self):
+        """Forget the windows under way: the next frame starts them anew."""
+        self.states = None  # per batch of slots, each layer's (h, c), [b, hidden, H', W']
+        self.h_gates = None  # of the next window to finish: each layer's hidden projection
+        self.frame = None  # the number of the last frame rolled in
+        self.count = 0  # frames rolled in since the windows started
+
+    def ready(self, frame):
+        """
+        Tell whether the window ending at a frame has taken all but its last step.
+
+        :param frame: the frame's number (consecutive frames, consecutive numbers)
+        :returns: ``True`` when the ``T - 1`` frames before it were rolled in
+        """
+        return self.count >= self.slots and self.frame == frame - 1
+
+    def finish(self, x_gates, frame):
+        """
+        Take the last step of the window ending at a frame.
+
+        :param x_gates: the frame's first-layer input projection, ``[1, 4 * hidden[0], H',
+            W']``
+        :param frame: its number
+        :returns: that window's state, each layer's ``(h, c)``, ``[1, hidden[l], H', W']``
+            (:meth:`~pedmtl_ros.model.convlstm.ConvLSTMHead.readout` takes it)
+        :raises ValueError: when the window is not ready (:meth:`ready`)
+        """
+        if not self.ready(frame):
+            raise ValueError(f'the window ending at frame {frame} is not under way '
+                             f'(last frame rolled in: {self.frame})')
+        return self.head.advance([x_gates], self._slot(frame % self.slots), self.h_gates)
+
+    def roll(self, x_gates, frame):
+        """
+        Advance every window under way by a frame, the one that starts with it among them.
+
+        A frame whose number does not follow the last one's starts the windows anew.
+
+        :param x_gates: the frame's first-layer input projection, ``[1, 4 * hidden[0], H',
+            W']``
+        :param frame: its number
+        """
+        if self.states is None or self.frame != frame - 1:
+            self.reset()
+            self.states = [self._zeros(min(self.batch, self.slots - first), x_gates)
+                           for first in range(0, self.slots, self.batch)]
+        else:
+            # the slot of the window this frame ended (or would have, in a longer stream)
+            # goes to the one that starts with it
+            for h, c in self._slot(frame % self.slots):
+                h.zero_()
+                c.zero_()
+        self.states = [self.head.advance([x_gates], states) for states in self.states]
+        self.frame, self.count = frame, self.count + 1
+        self.h_gates = None
+        if self.count >= self.slots:
+            # the next window to end: its hidden projections, before its last input comes
+            self.h_gates = self.head.hidden_gates(self._slot((frame + 1) % self.slots))
+
+    def _slot(self, slot):
+        # each layer's (h, c) of one window, [1, hidden[l], H', W'] views of its batch
+        batch, index = divmod(slot, self.batch)
+        return [(h[index:index + 1], c[index:index + 1]) for h, c in self.states[batch]]
+
+    def _zeros(self, count, x_gates):
+        # each layer's zero (h, c), [count, hidden[l], H', W'], as x_gates' device and dtype
+        size = x_gates.shape[2:]
+        return [tuple(x_gates.new_zeros((count, cell.hidden) + tuple(size)).contiguous(
+            memory_format=self.memory_format) for _ in range(2)) for cell in self.head.cells]
+
+
 @dataclass(frozen=True)
 class PedestrianRecord:
     """
@@ -314,16 +425,18 @@ class StreamingEngine:
             :attr:`packed_intent_layers`) or, where they cannot be, the ConvLSTM in NCHW (or
             in the format :meth:`warm_up` times faster), and keep each frame's first-layer
             ConvLSTM input projection in the ring instead of its tap, laid out as the
-            ConvLSTM's maps, so it is computed once instead of ``T`` times (outputs equal the
-            reference within 1e-4; :attr:`ring` is then :attr:`gates`)
-        :param lookahead: with ``optimize``, once a frame's result is out, run the next
-            window's first ``T - 1`` ConvLSTM steps (its frames are all in) in a background
-            thread, so the next frame waits for one step instead of ``T``. The arithmetic is
-            the same; the work moves between frames, off the latency path, when there is idle
-            time between them (at the weights' frame rate). A frame that comes while those
-            steps have longer to run than its trunk would lose on one thread runs its
-            trunk beside them, in a thread of its own, and only its intention step waits for
-            them
+            ConvLSTM's maps, so it is computed once instead of ``T`` times, and keep the
+            windows under way (:class:`RollingWindows`, in :attr:`rolling`): a frame takes
+            its own window's last step and the other ``T - 1`` windows' steps, those in
+            batches, instead of its window's ``T`` steps one after the other (outputs equal
+            the reference within 1e-4; :attr:`ring` is then :attr:`gates`)
+        :param lookahead: with ``optimize``, once a frame's result is out, run the steps of
+            the windows under way in a background thread, so the next frame waits for one
+            step. The arithmetic is the same; the work moves between frames, off the latency
+            path, when there is idle time between them (at the weights' frame rate). A frame
+            that comes while those steps have longer to run than its trunk would lose on one
+            thread runs its trunk beside them, in a thread of its own, and only its
+            intention step waits for them
         :param precision: with ``optimize``, the detector's arithmetic: ``fp32`` (the
             reference) or ``bf16`` (its convolutions in bfloat16, packed the same way: about
             1.5 times as fast on this project's CPU, which has AMX, and refused on a CPU where
@@ -379,9 +492,13 @@ class StreamingEngine:
                 size // model.intent.pool for size in self.detector.grid)
             self.gates = FeatureRing(model.config.seq_len, gate_shape, self.device)
             self.ring = self.gates
+            # the windows under way: each frame ends one and advances the others a step
+            self.rolling = RollingWindows(model.intent, model.config.seq_len, ROLL_BATCH) \
+                if model.config.seq_len > 1 else None
         else:
             shape = (self.detector.tap_channels,) + tuple(self.detector.grid)
             self.ring, self.gates = FeatureRing(model.config.seq_len, shape, self.device), None
+            self.rolling = None
         # Every helper thread below runs its torch work on one intra-op thread (OpenMP keeps
         # the count per thread). A helper with more would open a second OpenMP team, and
         # libgomp, managing more threads than cores, then throttles the spin-waits of every
@@ -394,7 +511,7 @@ class StreamingEngine:
         self.pool = ThreadPoolExecutor(2, thread_name_prefix='pedmtl-head',
                                        initializer=torch.set_num_threads,
                                        initargs=(self.head_threads,)) if parallel else None
-        # the next window's first T - 1 steps run here, on one thread: their small
+        # the steps of the windows under way run here, on one thread: their small
         # convolutions gained little from two, and the rest stay free for the
         # middleware and the camera between frames; at the lowest priority
         # (:func:`background_thread`), so they never hold up a frame's result
@@ -410,7 +527,7 @@ class StreamingEngine:
                                              initializer=torch.set_num_threads,
                                              initargs=(self.head_threads,)) \
             if lookahead else None
-        self._ahead = None  # the future of those steps' states, for the next frame
+        self._ahead = None  # the future of those steps (their span), for the next frame
         self._ahead_started = None  # when they were submitted, in perf_counter seconds
         self._ahead_span = None  # the (start, end) of the steps the current frame used
         self._ahead_wait = None  # the (start, end) of the current frame's wait for them
@@ -434,6 +551,8 @@ class StreamingEngine:
         """Empty the ring buffer: intention is unknown until it refills."""
         self._drop_ahead()  # first: the steps ahead read the ring
         self.ring.reset()  # optimized, the gates ring: the engine keeps one ring either way
+        if self.rolling is not None:
+            self.rolling.reset()
 
     def close(self):
         """Stop the head threads."""
@@ -483,46 +602,52 @@ class StreamingEngine:
             futures_wait([ahead])
             self._ahead_wait = (start, time.perf_counter())
         self.gates.push(gates)
-        if not self.gates.full:
-            return None
+        frame, newest = self.gates.count, self.gates.latest()[None]  # [1, 4 * hidden, H', W']
         if ahead is not None:
-            # the window's first T - 1 steps ran after the last frame: only this one is left
-            # (a failure of theirs is raised here, once, after this frame entered the ring)
-            states, h_gates, self._ahead_span = ahead.result()
-            newest = self.gates.latest()[None, None]  # [1, 1, 4 * hidden, H', W'], a view
-            return head.readout(head.advance(newest, states, h_gates))
-        # the window as views of its slots, oldest first (ordered() copies a wrapped ring)
-        return head.forward_gates(self.gates.views(self.gates.newest_slots(self.gates.capacity)))
+            # the windows under way took the last frame's step after it: this frame's window
+            # has one left (a failure of theirs is raised here, once, after this frame entered
+            # the ring; the windows then start anew, and a full ring is computed whole)
+            self._ahead_span = ahead.result()
+        logits = None
+        if self.gates.full:
+            if self.rolling is not None and self.rolling.ready(frame):
+                logits = head.readout(self.rolling.finish(newest, frame))
+            else:
+                # the window as views of its slots, oldest first (ordered() copies a wrapped
+                # ring): after a reset of the windows under way, until they catch up
+                logits = head.forward_gates(
+                    self.gates.views(self.gates.newest_slots(self.gates.capacity)))
+        if self.rolling is not None and not self.lookahead:
+            self.rolling.roll(newest, frame)  # the other windows' steps, here and now
+        return logits
 
     def _schedule_ahead(self):
-        steps = self.gates.capacity - 1
-        if steps < 1 or len(self.gates) < steps:
+        if self.rolling is None or not len(self.gates):
             return
-        # the slots are named now and read in the job, off the latency path: the next push
-        # waits for the job (``_intent_from_gates``), and reset drops it before emptying
+        # the newest frame's projection, a view of its slot, read in the job off the latency
+        # path: the next push waits for the job (``_intent_from_gates``), and reset drops it
+        # before emptying the ring
         self._ahead_started = time.perf_counter()
-        self._ahead = self.ahead_pool.submit(self._advance, self.gates.newest_slots(steps))
+        self._ahead = self.ahead_pool.submit(self._advance, self.gates.latest()[None],
+                                             self.gates.count)
 
-    def _advance(self, slots):
+    def _advance(self, x_gates, frame, rolling=None):
+        # the windows under way (the engine's unless given) take the frame's step, and the
+        # next one to end its hidden projections: the next frame's own step then adds only
+        # its input's
         with torch.inference_mode():
             start = time.perf_counter()
-            # T - 1 views of the ring's slots, [1, 4 * hidden, H', W'] each: gathering them
-            # into one tensor first copied 3.9 MB a frame (0.3-0.8 ms on one thread); the
-            # ring's next push waits for this job, and reset drops it first
-            states = self.model.intent.advance(self.gates.views(slots))
-            # and the hidden projections of the last step's states: the frame's own step
-            # then adds only its input's
-            h_gates = self.model.intent.hidden_gates(states)
-            return states, h_gates, (start, time.perf_counter())
+            (self.rolling if rolling is None else rolling).roll(x_gates, frame)
+            return start, time.perf_counter()
 
     def wait_ahead(self):
         """
-        Wait for the next window's steps under way in the background (``lookahead``).
+        Wait for the steps of the windows under way in the background (``lookahead``).
 
         :returns: their ``(start, end)`` in ``time.perf_counter()`` seconds, or ``None`` when
             none are under way
         """
-        return None if self._ahead is None else self._ahead.result()[-1]
+        return None if self._ahead is None else self._ahead.result()
 
     def _learn(self, name, span):
         seconds, mean = span[1] - span[0], self.costs[name]
@@ -548,34 +673,55 @@ class StreamingEngine:
         if layout != 'packed':
             self.model.intent.to(memory_format=formats[layout])
         self.gates.set_memory_format(formats[layout])
+        if self.rolling is not None:
+            # their states laid out anew as they start again
+            self.rolling.memory_format = formats[layout]
+            self.rolling.reset()
         self.intent_layout = layout
 
-    def _intent_work(self):
-        # a frame's intention work as the engine runs it: with lookahead the steps ahead (in
-        # their thread) and the frame's projection and one step; without, the projection and
-        # the whole window
-        head, t = self.model.intent, self.gates.capacity
+    def _intent_work(self, rolling):
+        # a frame's intention work as the engine runs it: the frame's projection, its
+        # window's last step and the other windows' steps (with lookahead, in their thread),
+        # on rolling windows under way; with no windows to roll (T = 1), the whole window
+        head = self.model.intent
         tap = torch.zeros((1, self.detector.tap_channels) + tuple(self.detector.grid),
                           device=self.device).contiguous(memory_format=torch.channels_last)
-        window = self.gates.data.unsqueeze(0)  # [1, T, 4 * hidden, H', W']
         with torch.inference_mode():
-            if self.lookahead:
-                slots = torch.arange(t - 1)
-                states, h_gates, _ = self.ahead_pool.submit(self._advance, slots).result()
-                newest = head.input_gates(tap).unsqueeze(1)  # [1, 1, 4 * hidden, H', W']
-                logits = head.readout(head.advance(newest, states, h_gates))
+            x_gates = head.input_gates(tap)  # [1, 4 * hidden, H', W']
+            if rolling is None:
+                logits = head.forward_gates(x_gates.unsqueeze(1))
             else:
-                head.input_gates(tap)
-                logits = head.forward_gates(window)
+                frame = rolling.frame + 1
+                logits = head.readout(rolling.finish(x_gates, frame))
+                if self.lookahead:
+                    self.ahead_pool.submit(self._advance, x_gates, frame, rolling).result()
+                else:
+                    rolling.roll(x_gates, frame)
             logits.cpu()  # waits for a GPU
+
+    def _scratch_windows(self, memory_format):
+        # windows under way for _intent_work, of this layout, all but one step taken
+        if self.rolling is None:
+            return None
+        t = self.gates.capacity
+        rolling = RollingWindows(self.model.intent, t, self.rolling.batch, memory_format)
+        x_gates = torch.zeros((1,) + tuple(self.gates.data.shape[1:]), device=self.device)
+        with torch.inference_mode():
+            for frame in range(1, t):
+                rolling.roll(x_gates.contiguous(memory_format=memory_format), frame)
+        return rolling
 
     def _choose_layout(self, rounds):
         times = {'nchw': [], 'channels_last': []}
+        formats = {'nchw': torch.contiguous_format, 'channels_last': torch.channels_last}
+        scratch = {}
         for index in range(2 * rounds + 2):
             layout = ('nchw', 'channels_last')[index % 2]
             self._set_layout(layout)
+            if layout not in scratch:
+                scratch[layout] = self._scratch_windows(formats[layout])
             start = time.perf_counter()
-            self._intent_work()
+            self._intent_work(scratch[layout])
             if index >= 2:  # one of each way first, untimed
                 times[layout].append(time.perf_counter() - start)
         self.layout_ms = {name: 1e3 * statistics.median(values)
@@ -594,13 +740,15 @@ class StreamingEngine:
         spin-waits. The frames were measurably slower (the trunk about 30% in one
         measurement, 60% in another, BENCHMARKS.md).
 
-        :param choose_heads: with ``lookahead`` and ``parallel``, also time frames with the
-            heads in parallel (each on one thread) and one after the other (on all of
-            them), alternately, and keep the faster (:attr:`heads_parallel`). With the
-            steps ahead done, a frame's intention is one step: where the detector's rest is
-            much longer, it runs faster on all the threads than beside that step. The choice
-            stays open: later frames keep a running mean of the heads' time the chosen way,
-            one in ``RECHECK_EVERY`` times them the other way, and the faster way is kept
+        :param choose_heads: with ``parallel``, also time frames with the heads in parallel
+            (each on one thread) and one after the other (on all of them), alternately, and
+            keep the faster (:attr:`heads_parallel`). With ``lookahead`` a frame's intention
+            is one step: where the detector's rest is much longer, it runs faster on all the
+            threads than beside that step. Without, on a CPU with AVX2 alone, the two heads
+            on one thread each ran slower than in series on both (BENCHMARKS.md, session
+            26). The choice stays open: later frames keep a running mean of the heads' time
+            the chosen way, one in ``RECHECK_EVERY`` times them the other way, and the faster
+            way is kept
         :param rounds: frames timed each way
         :param choose_layout: with ``optimize``, first time a frame's intention work (with
             ``lookahead``, the steps ahead and the frame's own step) with the ConvLSTM NCHW
@@ -623,7 +771,7 @@ class StreamingEngine:
         if self.trunk_pool is not None:
             self.trunk_pool.submit(self._trunk, frame, {}).result()
         chosen = None
-        if choose_heads and self.lookahead and self.pool is not None:
+        if choose_heads and self.pool is not None:
             self._choosing = False
             times = {True: [], False: []}
             for index in range(2 * rounds + 2):

@@ -40,10 +40,15 @@ def test_bench_measures_every_variant(tmp_path):
     assert result['param_mb']['sequential'] == want
     assert write_plot(result, tmp_path / 'b.png').is_file()
     table = format_table(result)
-    assert table.count('\n') == 7
-    heads = result['lookahead_heads']
-    assert heads['parallel'] == (heads['parallel_ms'] <= heads['serial_ms'])
-    assert isinstance(heads['parallel_at_end'], bool)
+    assert table.count('\n') == 8
+    for name in ('optimized', 'lookahead'):  # both optimized engines chose their heads
+        heads = result[f'{name}_heads']
+        assert heads['parallel'] == (heads['parallel_ms'] <= heads['serial_ms'])
+        assert isinstance(heads['parallel_at_end'], bool)
+        assert table.splitlines()[-3 if name == 'optimized' else -2] == (
+            f'{name} heads {"in parallel" if heads["parallel"] else "in series"} after '
+            f'warm-up (the heads {heads["parallel_ms"]:.1f} ms a frame in parallel, '
+            f'{heads["serial_ms"]:.1f} in series)')
     # both optimized engines timed their ConvLSTM each way and kept the faster
     layouts = result['intent_layout']
     assert layouts.keys() == {'single_shot_optimized', 'single_shot_lookahead'}
@@ -59,17 +64,13 @@ def test_bench_measures_every_variant(tmp_path):
                     '' if packed else f' ({layouts[f"single_shot_{name}"]["nchw"]:.1f} / '
                     f'{layouts[f"single_shot_{name}"]["channels_last"]:.1f} ms)')
                     for name in ('optimized', 'lookahead')))
-    assert table.splitlines()[-2] == (
-        f'lookahead heads {"in parallel" if heads["parallel"] else "in series"} after warm-up '
-        f'(the heads {heads["parallel_ms"]:.1f} ms a frame in parallel, '
-        f'{heads["serial_ms"]:.1f} in series)')
     # throughput with frames back to back: three alternating blocks of two windows each
     stream = result['stream_fps']
     assert stream['frames'] == 2 * tiny_config().seq_len
     for name in ('single_shot_optimized', 'single_shot_lookahead'):
         blocks = stream['rounds_fps'][name]
         assert len(blocks) == 3 and min(blocks) > 0 and stream[name] == np.median(blocks)
-    assert table.splitlines()[-3] == (
+    assert table.splitlines()[-4] == (
         f'back to back (median of 3 blocks of {stream["frames"]} frames): optimized single '
         f'shot {stream["single_shot_optimized"]:.1f} fps, lookahead '
         f'{stream["single_shot_lookahead"]:.1f} fps')

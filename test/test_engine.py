@@ -9,7 +9,8 @@ from conftest import needs_bf16, randomize_bn, tiny_config
 import numpy as np
 from pedmtl_ros.config import INTENT_UNKNOWN
 from pedmtl_ros.engine import BACKGROUND_NICE, background_thread, FeatureRing, pin_malloc, \
-    StreamingEngine
+    RollingWindows, StreamingEngine
+from pedmtl_ros.model.convlstm import ConvLSTMHead
 from pedmtl_ros.model.multitask import MultitaskNet
 import pytest
 import torch
@@ -97,6 +98,67 @@ def test_feature_ring_keeps_its_layout_and_values_through_pushes_and_relayout():
     assert ring.data.is_contiguous() and torch.equal(ring.ordered(), maps[2:])
     with pytest.raises(ValueError, match=r'channels-last ring holds \(C, H, W\) maps, got \(4,\)'):
         FeatureRing(2, (4,), memory_format=torch.channels_last)
+
+
+def _rolling_case(seed=0, frames=13):
+    # a small head (3 layers, hidden 3, 4, 5) and a stream of first-layer projections
+    torch.manual_seed(seed)
+    head = ConvLSTMHead(6, hidden=(3, 4, 5), num_anchors=2).eval()
+    with torch.inference_mode():
+        gates = head.input_gates(torch.randn(frames, 6, 5, 7))  # [frames, 12, 5, 7]
+    return head, [g[None] for g in gates]
+
+
+@pytest.mark.parametrize('batch', [1, 2, 3, 8])
+def test_rolling_windows_finish_each_window_as_the_whole_window(batch):
+    head, stream = _rolling_case()
+    t = 4
+    rolling = RollingWindows(head, t, batch)
+    with torch.inference_mode():
+        for frame, x_gates in enumerate(stream, start=1):
+            assert rolling.ready(frame) == (frame >= t)
+            if frame >= t:
+                got = head.readout(rolling.finish(x_gates, frame))
+                want = head.forward_gates(torch.cat(stream[frame - t:frame])[None])
+                torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-5)
+            rolling.roll(x_gates, frame)
+    # T - 1 windows under way, in batches of at most ``batch``
+    assert sum(states[0][0].shape[0] for states in rolling.states) == t - 1
+    assert all(states[0][0].shape[0] <= batch for states in rolling.states)
+
+
+def test_rolling_windows_start_anew_after_a_gap_or_reset():
+    head, stream = _rolling_case(frames=16)
+    t = 4
+    rolling = RollingWindows(head, t, 2)
+    with torch.inference_mode():
+        for frame in range(1, 6):
+            rolling.roll(stream[frame - 1], frame)
+        assert rolling.ready(6) and not rolling.ready(7)
+        # frame 6 skipped: frame 7's windows start with it, and the first to end is 10's
+        for frame in range(7, 13):
+            assert rolling.ready(frame) == (frame >= 10), frame
+            if rolling.ready(frame):
+                got = head.readout(rolling.finish(stream[frame - 1], frame))
+                want = head.forward_gates(torch.cat(stream[frame - t:frame])[None])
+                torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-5)
+            rolling.roll(stream[frame - 1], frame)
+        rolling.reset()
+        assert rolling.states is None and not rolling.ready(13)
+        with pytest.raises(ValueError, match='frame 13 is not under way'):
+            rolling.finish(stream[12], 13)
+
+
+def test_rolling_windows_keep_the_given_layout_and_reject_bad_sizes():
+    head, stream = _rolling_case()
+    rolling = RollingWindows(head, 3, memory_format=torch.channels_last)
+    with torch.inference_mode():
+        rolling.roll(stream[0].contiguous(memory_format=torch.channels_last), 1)
+    h = rolling.states[0][0][0]
+    assert h.is_contiguous(memory_format=torch.channels_last) and not h.is_contiguous()
+    for length, batch, match in ((1, 5, 'length of at least 2'), (3, 0, 'batch')):
+        with pytest.raises(ValueError, match=match):
+            RollingWindows(head, length, batch)
 
 
 def _variant(tiny_model, overrides):
@@ -207,9 +269,14 @@ def test_engine_rejects_bad_image_and_device(tiny_model):
         StreamingEngine(tiny_model, device='tpu')
 
 
-@pytest.mark.parametrize('overrides', [{}, {'intent_pool': 2}, {'lstm_input_kernel': 1},
-                                       {'lstm_input_kernel': 1, 'lstm_deep_input_kernel': 1}])
-def test_engine_optimized_path_equals_reference(tiny_model, overrides):
+@pytest.mark.parametrize('overrides,batch', [({}, None), ({}, 2), ({'intent_pool': 2}, None),
+                                             ({'lstm_input_kernel': 1}, None),
+                                             ({'lstm_input_kernel': 1,
+                                               'lstm_deep_input_kernel': 1}, None)])
+def test_engine_optimized_path_equals_reference(tiny_model, overrides, batch, monkeypatch):
+    import pedmtl_ros.engine as engine_module
+    if batch is not None:  # the windows under way in batches of 2 (of 2 and 1 for T = 4)
+        monkeypatch.setattr(engine_module, 'ROLL_BATCH', batch)
     tiny_model = _variant(tiny_model, overrides)
     frames = _frames(9)
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000}
@@ -236,6 +303,7 @@ def test_engine_optimized_path_equals_reference(tiny_model, overrides):
     cells = fast.model.intent.cells
     assert ref.ring.data.shape[1] == tiny_model.detector.tap_channels and ref.gates is None
     assert fast.ring is fast.gates
+    assert fast.rolling.batch == (batch or engine_module.ROLL_BATCH) and ref.rolling is None
     assert fast.ring.data.shape[1] == cells[0].input_conv.out_channels
     # the detector in NHWC and the ConvLSTM cells, their convolutions packed for oneDNN where
     # it is there; the ConvLSTM, whose gates are channel slices, in NCHW
@@ -337,8 +405,9 @@ def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model,
                 assert ahead._ahead is None
             a, b = whole.process(frame), ahead.process(frame)
             assert a.intent_ready == b.intent_ready
-            # the next window's first T - 1 steps are under way once T - 1 frames are in
-            assert (ahead._ahead is not None) == (b.buffer_fill >= t - 1)
+            # after every frame, the windows under way take its step in the background
+            assert ahead._ahead is not None and whole._ahead is None
+            assert whole.rolling.frame == whole.ring.count  # without, in the intent stage
             got = {p.cell: p.p_cross for p in b.pedestrians}
             want = {p.cell: p.p_cross for p in a.pedestrians}
             assert got.keys() == want.keys() and want
@@ -346,7 +415,8 @@ def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model,
                 assert max(abs(got[c] - want[c]) for c in want) < 1e-5, index
             else:
                 assert all(math.isnan(v) for v in got.values())
-        # the steps ahead also projected their last states: the frame's step does not
+        # the steps ahead also projected the next window's last states: the frame's step
+        # does not (a hidden convolution per layer for each batch of windows, and for that)
         threads = []
         for cell in ahead.model.intent.cells:
             cell.hidden_conv.register_forward_hook(
@@ -355,7 +425,9 @@ def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model,
         threads.clear()
         ahead.process(frames[-1])
         ahead.wait_ahead()
-        assert len(threads) == len(ahead.model.intent.cells) * (t - 1)
+        batches = len(ahead.rolling.states)
+        assert batches == math.ceil((t - 1) / ahead.rolling.batch)
+        assert len(threads) == len(ahead.model.intent.cells) * (batches + 1)
         assert all(name.startswith('pedmtl-ahead') for name in threads)
     assert ahead.ahead_pool is None and ahead._ahead is None  # closed
     with pytest.raises(ValueError, match='lookahead needs optimize'):
@@ -386,7 +458,7 @@ def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch):
         for frame in frames[:3]:  # T - 1 frames: the next window's steps are scheduled
             engine.process(frame)
 
-        def broken(steps):
+        def broken(x_gates, frame):
             raise RuntimeError('steps ahead failed')
         engine._drop_ahead()
         monkeypatch.setattr(engine, '_advance', broken)
@@ -394,8 +466,12 @@ def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch):
         with pytest.raises(RuntimeError, match='steps ahead failed'):
             engine.process(frames[3])
         monkeypatch.undo()
-        # the failed steps are gone: the next frame computes its whole window
+        # the failed steps are gone: the windows under way start anew, and until they have
+        # caught up, the next frames compute their whole window
+        assert not engine.rolling.ready(engine.ring.count + 1)
         assert engine.process(frames[4]).intent_ready
+        engine.wait_ahead()
+        assert engine.rolling.count == 1
 
 
 @pytest.mark.parametrize('case,parallel,series', [('beside', True, False),
@@ -410,14 +486,21 @@ def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_mode
     frames = _frames(t + 2)
     with StreamingEngine(tiny_model, **kwargs) as whole, \
             StreamingEngine(tiny_model, lookahead=True, **kwargs) as ahead:
-        for frame in frames[:t]:
+        for frame in frames[:t - 1]:
             whole.process(frame)
             ahead.process(frame)
-        ahead.wait_ahead()
+            ahead.wait_ahead()
         assert None not in (ahead.costs['trunk'], ahead.costs['ahead'])
         assert ahead.costs['trunk_beside'] is None  # every frame came after the steps
-        advance, trunk, rest = ahead.model.intent.advance, ahead.detector.trunk, \
-            ahead.detector.rest
+        roll, trunk, rest = ahead.rolling.roll, ahead.detector.trunk, ahead.detector.rest
+
+        def slow_roll(x_gates, frame):
+            if frame == t:  # the steps of the frame before the timed one's, slow
+                threading.Event().wait(0.5)
+            return roll(x_gates, frame)
+        monkeypatch.setattr(ahead.rolling, 'roll', slow_roll)
+        whole.process(frames[t - 1])
+        ahead.process(frames[t - 1])  # its slow steps ahead, under way when the frame comes
         ahead.heads_parallel = not series  # as warm_up(choose_heads=True) may set it
         threads, rest_threads = [], []
 
@@ -426,21 +509,13 @@ def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_mode
             return rest(cache)
         monkeypatch.setattr(ahead.detector, 'rest', named_rest)
 
-        def slow_advance(gates, states=None, h_gates=None):
-            steps = gates.shape[1] if torch.is_tensor(gates) else len(gates)
-            if steps > 1:  # the steps ahead (views of the ring's slots), not the frame's own
-                threading.Event().wait(0.5)
-            return advance(gates, states, h_gates)
-
         def named_trunk(x):
             threads.append(threading.current_thread().name)
             return trunk(x)
-        monkeypatch.setattr(ahead.model.intent, 'advance', slow_advance)
         monkeypatch.setattr(ahead.detector, 'trunk', named_trunk)
         # the steps usually take 10 s (beside pays) or as long as they have already run
         ahead.costs['ahead'] = 10.0 if case == 'beside' else 0.0
-        ahead._drop_ahead()
-        ahead._schedule_ahead()  # slow steps ahead, under way when the frame comes
+        assert not ahead._ahead.done()
         b = ahead.process(frames[t])
         a = whole.process(frames[t])
         steps_end = b.timings['ahead'][1]
@@ -512,13 +587,16 @@ def _same_intention_after_reset(plain, chosen, frames):
     return b
 
 
-def test_engine_warm_up_chooses_the_faster_heads_and_keeps_the_outputs(tiny_model):
+@pytest.mark.parametrize('lookahead', [True, False])
+def test_engine_warm_up_chooses_the_faster_heads_and_keeps_the_outputs(tiny_model, lookahead):
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
               'optimize': True}
     frames = _frames(tiny_model.config.seq_len + 1)
     with StreamingEngine(tiny_model, **kwargs) as plain, \
-            StreamingEngine(tiny_model, lookahead=True, **kwargs) as chosen:
-        assert plain.warm_up(choose_heads=True) is None and plain.heads_parallel  # no lookahead
+            StreamingEngine(tiny_model, parallel=False, **kwargs) as serial, \
+            StreamingEngine(tiny_model, lookahead=lookahead, **kwargs) as chosen:
+        # heads built to run in series have no threads to choose
+        assert serial.warm_up(choose_heads=True) is None and not serial.heads_parallel
         timed = chosen.warm_up(choose_heads=True, rounds=3)
         assert timed['parallel_ms'] > 0 and timed['serial_ms'] > 0
         assert chosen.heads_parallel == (timed['parallel_ms'] <= timed['serial_ms'])

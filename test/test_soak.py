@@ -174,9 +174,9 @@ def test_run_soak_streams_through_the_node(tmp_path):
     assert done.returncode == (0 if summary['passed'] else 1), done.stdout + done.stderr
     assert summary['node_exit_code'] == 0 and summary['node_alive_at_end']
     assert summary['node_params'] == {'lookahead': 'false'}  # the node took it
-    # the node's warm-up line, recorded: without lookahead there is no order of heads to choose
+    # the node's warm-up line, recorded: without lookahead it chose the order of heads too
     assert summary['node_warm_up'].startswith('engine warm in ')
-    assert 'heads' not in summary['node_warm_up']
+    assert '; heads in ' in summary['node_warm_up']
     assert ' of the ConvLSTM (cells and readout)' in summary['node_warm_up']  # packed all the same
     assert 'remap rule' not in done.stderr  # nor did rcl read it off the soak's command line
     assert summary['images_sent'] == pytest.approx(180, abs=3)

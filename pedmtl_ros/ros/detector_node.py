@@ -93,16 +93,17 @@ PARAMETERS = {
                        "convolutions (its cells' and its readout) prepacked the same way "
                        '(without oneDNN: the ConvLSTM in the layout warm-up timed faster) '
                        "with each cell's tanh run as a sigmoid, and compute the first "
-                       'ConvLSTM projection of each frame once (equal to the reference within '
-                       '1e-4)',
+                       'ConvLSTM projection of each frame once, and advance the windows under '
+                       'way a step each per frame, in batches, instead of recomputing the '
+                       "frame's window (equal to the reference within 1e-4)",
                  None),
     'precision': ('fp32', 'with optimize: the detector arithmetic, fp32 (the reference) or bf16 '
                           '(bfloat16, on the matrix units of CPUs with AMX: about 40% less '
                           'time a frame there; refused at startup where oneDNN has no '
                           'bfloat16; detections within its rounding)',
                   ('fp32', 'bf16')),
-    'lookahead': (True, "with optimize: once a frame is out, run the next window's first "
-                        'T - 1 ConvLSTM steps in the background, so a frame waits for one step '
+    'lookahead': (True, 'with optimize: once a frame is out, run the steps of the windows '
+                        'under way in the background, so a frame waits for one step '
                         '(the same arithmetic; the work moves into the idle time between '
                         'frames); a frame that comes while they have long to run runs its trunk '
                         'beside them', None),
