@@ -765,3 +765,32 @@ def test_pin_malloc_sets_both_thresholds_or_says_it_could_not():
     assert pin_malloc(libc, 1 << 20, 2 << 20) is True
     assert libc.calls == [(-3, 1 << 20), (-1, 2 << 20)]  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD
     assert pin_malloc(FakeLibc(0)) is False  # glibc refused (a value over its maximum)
+
+
+def test_engine_rolling_windows_of_the_shipped_weights_equal_the_reference():
+    # the shipped model's windows (T = 15: 14 under way, in batches of ROLL_BATCH) through
+    # every slot twice, the optimized and lookahead engines against the reference
+    from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
+    model = load_checkpoint(default_checkpoint())['model']
+    t = model.config.seq_len
+    kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 300}
+    rng = np.random.default_rng(3)
+    frames = [rng.integers(0, 256, (360, 640, 3), dtype=np.uint8) for _ in range(2 * t + 2)]
+    with StreamingEngine(model, **kwargs) as ref, \
+            StreamingEngine(model, optimize=True, **kwargs) as fast, \
+            StreamingEngine(model, optimize=True, lookahead=True, **kwargs) as ahead:
+        compared = 0
+        for frame in frames:
+            a, b, c = ref.process(frame), fast.process(frame), ahead.process(frame)
+            assert a.intent_ready == b.intent_ready == c.intent_ready
+            if not a.intent_ready:
+                continue
+            want = {p.cell: p.p_cross for p in a.pedestrians}
+            for result in (b, c):
+                got = {p.cell: p.p_cross for p in result.pedestrians}
+                common = want.keys() & got.keys()  # near-equal scores may cross the top 300
+                assert len(common) > 0.9 * len(want)
+                assert max(abs(got[cell] - want[cell]) for cell in common) < 1e-4
+                compared += len(common)
+        assert fast.rolling.frame == len(frames) and compared
+        assert len(fast.rolling.states) == math.ceil((t - 1) / fast.rolling.batch) > 1
