@@ -57,11 +57,22 @@ def check_precision(dtype, device):
     :param device: where the detector runs
     :raises ValueError: for bfloat16 on a CPU where oneDNN has no bfloat16 path
         (:func:`~pedmtl_ros.model.onednn.bf16_supported`)
+    :warns RuntimeWarning: for bfloat16 on a CPU where oneDNN runs it without bfloat16 units
+        (AVX-512 without its BF16 extension and no AMX, :func:`~pedmtl_ros.model.onednn.
+        bf16_native`): oneDNN emulates the arithmetic there (its v0.20 release notes), which
+        OpenVINO's bfloat16 guide calls significantly slower than FP32. No such CPU was
+        measured here; emulated bfloat16 training on AVX2 took 7-8 times the float32 step
+        (RESULTS.md, session 26)
     """
-    if (dtype == torch.bfloat16 and torch.device(device).type == 'cpu' and
-            not onednn.bf16_supported()):
+    if dtype != torch.bfloat16 or torch.device(device).type != 'cpu':
+        return
+    if not onednn.bf16_supported():
         raise ValueError("precision 'bf16' needs a CPU on which oneDNN runs bfloat16 (AVX-512 "
                          'BW/VL/DQ, AVX-NE-CONVERT or AMX), and this one has none: use fp32')
+    if not onednn.bf16_native():
+        warnings.warn("precision 'bf16' on a CPU without bfloat16 units (no AMX, no AVX-512 "
+                      'BF16): oneDNN emulates it here, likely slower than fp32 (compare with '
+                      'pedmtl bench --precision bf16)', RuntimeWarning, stacklevel=2)
 
 
 def background_thread(threads, nice=BACKGROUND_NICE):

@@ -389,6 +389,23 @@ def test_engine_refuses_bf16_on_a_cpu_without_onednn_bfloat16(tiny_model, monkey
         assert fast.precision == 'fp32'
 
 
+def test_check_precision_warns_where_bfloat16_is_emulated(monkeypatch, recwarn):
+    from pedmtl_ros.engine import check_precision
+    from pedmtl_ros.model import onednn
+    monkeypatch.setattr(onednn, 'bf16_supported', lambda: True)
+    for native in (True, False):
+        monkeypatch.setattr(onednn, 'bf16_native', lambda native=native: native)
+        for dtype, device in ((torch.bfloat16, 'cpu'), (torch.float32, 'cpu'),
+                              (torch.bfloat16, 'cuda')):
+            recwarn.clear()
+            check_precision(dtype, device)
+            warned = [str(w.message) for w in recwarn if w.category is RuntimeWarning]
+            if not native and dtype == torch.bfloat16 and device == 'cpu':
+                assert len(warned) == 1 and 'oneDNN emulates it here' in warned[0]
+            else:
+                assert not warned
+
+
 @pytest.mark.parametrize('overrides', [{}, {'lstm_input_kernel': 1, 'lstm_deep_input_kernel': 1}])
 def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model, overrides):
     tiny_model = _variant(tiny_model, overrides)
