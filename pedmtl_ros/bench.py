@@ -346,6 +346,8 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             'threads': torch.get_num_threads(), 'repeats': repeats,
             'sequential_backbone': sequential.name, 'results': results,
             'vgg16_crop_ms': crop_ms, 'stream_fps': throughput,
+            # whether frames back to back left the lookahead engine rolling its windows inline
+            'lookahead_inline_rolls_at_end': lookahead.inline_rolls,
             **{f'{name}_heads': dict(heads[f'single_shot_{name}'],
                                      parallel=(heads[f'single_shot_{name}']['parallel_ms'] <=
                                                heads[f'single_shot_{name}']['serial_ms']),

@@ -29,6 +29,7 @@ import torch
 
 COST_RATE = 0.2  # how fast the running means of stage times follow the last frames
 RECHECK_EVERY = 50  # after warm_up(choose_heads=True), every 50th frame runs the other heads
+SWITCH_AFTER = 3  # frames in a row before lookahead rolls the windows inline, or back
 ROLL_BATCH = 7  # windows per batched step of RollingWindows (BENCHMARKS.md, session 27)
 BACKGROUND_NICE = 19  # the steps ahead's thread: the lowest priority, it yields to every other
 # the detector's arithmetic: float32 (the reference), or bfloat16, which oneDNN runs on the
@@ -447,7 +448,12 @@ class StreamingEngine:
             path, when there is idle time between them (at the weights' frame rate). A frame
             that comes while those steps have longer to run than its trunk would lose on one
             thread runs its trunk beside them, in a thread of its own, and only its
-            intention step waits for them
+            intention step waits for them. Frames back to back leave those steps no idle
+            time: after ``SWITCH_AFTER`` frames in a row that came while they still ran, the
+            windows roll in the intention stage instead, on all the threads, as without
+            lookahead (:attr:`inline_rolls`), until ``SWITCH_AFTER`` frames in a row come
+            after an idle time that, with that roll moved out of the frame, would leave the
+            steps the time they took in the background
         :param precision: with ``optimize``, the detector's arithmetic: ``fp32`` (the
             reference) or ``bf16`` (its convolutions in bfloat16, packed the same way: about
             1.5 times as fast on this project's CPU, which has AMX, and refused on a CPU where
@@ -542,10 +548,17 @@ class StreamingEngine:
         self._ahead_started = None  # when they were submitted, in perf_counter seconds
         self._ahead_span = None  # the (start, end) of the steps the current frame used
         self._ahead_wait = None  # the (start, end) of the current frame's wait for them
+        # frames back to back leave the steps ahead no idle time to run in: after
+        # SWITCH_AFTER frames in a row that came while they still ran, the windows roll
+        # inline, in the intention stage, on all the threads (:attr:`inline_rolls`); after
+        # SWITCH_AFTER frames in a row that left them the time, in the background again
+        self.inline_rolls = False
+        self._in_a_row = 0  # frames in a row that argue for the other way
+        self._last_end = None  # when the last frame's result came out, perf_counter seconds
         # running means of the trunk on all threads, the trunk beside the steps ahead, and
         # those steps, in seconds: whether a frame waits for the steps or runs beside them
         self.costs = {'trunk': None, 'trunk_beside': None, 'ahead': None,
-                      'heads_parallel': None, 'heads_series': None}
+                      'heads_parallel': None, 'heads_series': None, 'roll_inline': None}
         self._choosing = False  # warm_up(choose_heads=True) sets it: heads_parallel adapts
         # the ConvLSTM's memory format ('nchw' or 'channels_last'; 'packed' when its cells'
         # convolutions are, which give channels-last maps either way and leave nothing to
@@ -628,8 +641,10 @@ class StreamingEngine:
                 # ring): after a reset of the windows under way, until they catch up
                 logits = head.forward_gates(
                     self.gates.views(self.gates.newest_slots(self.gates.capacity)))
-        if self.rolling is not None and not self.lookahead:
+        if self.rolling is not None and (not self.lookahead or self.inline_rolls):
+            start = time.perf_counter()
             self.rolling.roll(newest, frame)  # the other windows' steps, here and now
+            self._learn('roll_inline', (start, time.perf_counter()))
         return logits
 
     def _schedule_ahead(self):
@@ -799,6 +814,8 @@ class StreamingEngine:
             self.costs['heads_parallel'] = chosen['parallel_ms'] / 1e3
             self.costs['heads_series'] = chosen['serial_ms'] / 1e3
             self._choosing, self._since_other = True, 0
+        # the warm-up's frames waited for their steps ahead: the camera's decide from here
+        self.inline_rolls, self._in_a_row, self._last_end = False, 0, None
         self.reset()
         return chosen
 
@@ -846,6 +863,8 @@ class StreamingEngine:
             raise ValueError(f'source_size must be (height, width), got {source_size!r}')
         timings = {}
         beside = False
+        if self.lookahead:
+            self._choose_rolls()
         if self._ahead is not None and not self._ahead.done():
             beside = self._trunk_beside_pays()
             if beside:
@@ -913,9 +932,25 @@ class StreamingEngine:
                                                detections.scores[is_ped].cpu().tolist(),
                                                p_cross, cells.cpu().tolist()))
             timings['associate'] = (start, time.perf_counter())
-        if self.lookahead:
+        if self.lookahead and not self.inline_rolls:
             self._schedule_ahead()
+        self._last_end = time.perf_counter()
         return FrameResult(records, detections, ready, len(self.ring), timings)
+
+    def _choose_rolls(self):
+        # as a frame comes: background steps that are still under way argue for inline rolls;
+        # inline, an idle time since the last frame that, with the inline roll moved out of
+        # the frame, would have left the background steps their time (their last running
+        # mean, from before the switch) argues for the background
+        if self.inline_rolls:
+            idle = None if self._last_end is None else time.perf_counter() - self._last_end
+            other = idle is not None and self.costs['ahead'] is not None and \
+                idle + (self.costs['roll_inline'] or 0.0) > self.costs['ahead']
+        else:
+            other = self._ahead is not None and not self._ahead.done()
+        self._in_a_row = self._in_a_row + 1 if other else 0
+        if self._in_a_row >= SWITCH_AFTER:
+            self.inline_rolls, self._in_a_row = not self.inline_rolls, 0
 
     def _intent_label(self, p_cross):
         if math.isnan(p_cross):

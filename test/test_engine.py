@@ -171,6 +171,13 @@ def _variant(tiny_model, overrides):
     return model.eval()
 
 
+@pytest.fixture
+def background_steps(monkeypatch):
+    """Keep lookahead's steps in the background, however fast the frames come."""
+    import pedmtl_ros.engine as engine_module
+    monkeypatch.setattr(engine_module, 'SWITCH_AFTER', 10 ** 9)
+
+
 def _frames(n, seed=0):
     rng = np.random.default_rng(seed)
     return [rng.integers(0, 256, (120, 200, 3), dtype=np.uint8) for _ in range(n)]
@@ -407,7 +414,8 @@ def test_check_precision_warns_where_bfloat16_is_emulated(monkeypatch, recwarn):
 
 
 @pytest.mark.parametrize('overrides', [{}, {'lstm_input_kernel': 1, 'lstm_deep_input_kernel': 1}])
-def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model, overrides):
+def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model, overrides,
+                                                                     background_steps):
     tiny_model = _variant(tiny_model, overrides)
     frames = _frames(12)
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
@@ -451,6 +459,52 @@ def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model,
         StreamingEngine(tiny_model, lookahead=True)
 
 
+def test_engine_lookahead_rolls_inline_while_frames_leave_no_idle_time(tiny_model, monkeypatch):
+    import pedmtl_ros.engine as engine_module
+    switch = engine_module.SWITCH_AFTER
+    kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
+              'optimize': True}
+    t = tiny_model.config.seq_len
+    frames = _frames(t + 2 * switch + 2)
+    with StreamingEngine(tiny_model, **kwargs) as whole, \
+            StreamingEngine(tiny_model, lookahead=True, **kwargs) as ahead:
+        roll, rolled_in = ahead.rolling.roll, []
+
+        def slow_roll(x_gates, frame):
+            rolled_in.append(threading.current_thread().name)
+            if rolled_in[-1].startswith('pedmtl-ahead'):
+                threading.Event().wait(0.1)  # the steps ahead outlast the next frame's wait
+            return roll(x_gates, frame)
+        monkeypatch.setattr(ahead.rolling, 'roll', slow_roll)
+
+        def both(frame):
+            a, b = whole.process(frame), ahead.process(frame)
+            got = {p.cell: p.p_cross for p in b.pedestrians}
+            want = {p.cell: p.p_cross for p in a.pedestrians}
+            assert got.keys() == want.keys() and want
+            if a.intent_ready:
+                assert max(abs(got[c] - want[c]) for c in want) < 1e-5
+            return ahead.inline_rolls
+        # back to back: the first frame had no steps ahead; each after it came while they ran,
+        # and from the switch-th of those the windows roll inline, in no background thread
+        modes = [both(frame) for frame in frames[:t + switch]]
+        assert modes == [False] * switch + [True] * t
+        assert ahead._ahead is None and not rolled_in[-1].startswith('pedmtl-ahead')
+        assert rolled_in.count('pedmtl-ahead_0') == switch
+        assert 0 < ahead.costs['roll_inline'] < ahead.costs['ahead']  # inline: no 0.1 s wait
+        # frames after an idle time longer than the steps took: back to the background
+        modes = []
+        for frame in frames[t + switch:t + 2 * switch]:
+            threading.Event().wait(2 * ahead.costs['ahead'])
+            modes.append(both(frame))
+        assert modes == [True] * (switch - 1) + [False] and ahead._ahead is not None
+        ahead.wait_ahead()
+        assert rolled_in[-1] == 'pedmtl-ahead_0'
+        # warm-up starts the camera's frames in the background, whatever came before
+        ahead.inline_rolls = True
+        ahead.warm_up()
+        assert not ahead.inline_rolls and ahead._last_end is None
+
 def test_engine_source_size_gives_boxes_in_the_source_pixels(tiny_model):
     frame = _frames(1)[0]
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000}
@@ -468,7 +522,7 @@ def test_engine_source_size_gives_boxes_in_the_source_pixels(tiny_model):
                 engine.process(frame, bad)
 
 
-def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch):
+def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch, background_steps):
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'optimize': True, 'lookahead': True}
     frames = _frames(6)
     with StreamingEngine(tiny_model, **kwargs) as engine:
@@ -496,7 +550,8 @@ def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch):
                                                   ('beside', True, True),
                                                   ('almost_done', True, True)])
 def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_model, monkeypatch,
-                                                                       case, parallel, series):
+                                                                       case, parallel, series,
+                                                                       background_steps):
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
               'optimize': True, 'parallel': parallel}
     t = tiny_model.config.seq_len
