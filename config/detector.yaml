@@ -39,7 +39,7 @@
     optimize: true
     # with optimize: the detector arithmetic, fp32 (the reference) or bf16 (bfloat16, on the matrix units of CPUs with AMX: about 40% less time a frame there; refused at startup where oneDNN has no bfloat16; detections within its rounding)
     precision: 'fp32'
-    # with optimize: once a frame is out, run the steps of the windows under way in the background, so a frame waits for one step (the same arithmetic; the work moves into the idle time between frames); a frame that comes while they have long to run runs its trunk beside them
+    # with optimize: once a frame is out, run the steps of the windows under way in the background, so a frame waits for one step (the same arithmetic; the work moves into the idle time between frames); a frame that comes while they have long to run runs its trunk beside them, and while frames come back to back the windows roll inline instead
     lookahead: true
     # decode a compressed JPEG at 1/2, 1/4 or 1/8 of its size where that still covers the network input (faster for large images; boxes stay in its own pixels)
     reduced_decode: true

@@ -106,7 +106,8 @@ PARAMETERS = {
                         'under way in the background, so a frame waits for one step '
                         '(the same arithmetic; the work moves into the idle time between '
                         'frames); a frame that comes while they have long to run runs its trunk '
-                        'beside them', None),
+                        'beside them, and while frames come back to back the windows roll '
+                        'inline instead', None),
     'reduced_decode': (True, 'decode a compressed JPEG at 1/2, 1/4 or 1/8 of its size where '
                              'that still covers the network input (faster for large images; '
                              'boxes stay in its own pixels)', None),
