@@ -450,10 +450,10 @@ class StreamingEngine:
             thread runs its trunk beside them, in a thread of its own, and only its
             intention step waits for them. Frames back to back leave those steps no idle
             time: after ``SWITCH_AFTER`` frames in a row that came while they still ran, the
-            windows roll in the intention stage instead, on all the threads, as without
-            lookahead (:attr:`inline_rolls`), until ``SWITCH_AFTER`` frames in a row come
-            after an idle time that, with that roll moved out of the frame, would leave the
-            steps the time they took in the background
+            windows roll in the intention stage instead, as without lookahead (on all the
+            threads with the heads in series; :attr:`inline_rolls`), until ``SWITCH_AFTER``
+            frames in a row come after an idle time that, with that roll moved out of the
+            frame, would leave the steps the time they took in the background
         :param precision: with ``optimize``, the detector's arithmetic: ``fp32`` (the
             reference) or ``bf16`` (its convolutions in bfloat16, packed the same way: about
             1.5 times as fast on this project's CPU, which has AMX, and refused on a CPU where
@@ -550,7 +550,8 @@ class StreamingEngine:
         self._ahead_wait = None  # the (start, end) of the current frame's wait for them
         # frames back to back leave the steps ahead no idle time to run in: after
         # SWITCH_AFTER frames in a row that came while they still ran, the windows roll
-        # inline, in the intention stage, on all the threads (:attr:`inline_rolls`); after
+        # inline, in the intention stage (on all the threads with the heads in series,
+        # :attr:`inline_rolls`); after
         # SWITCH_AFTER frames in a row that left them the time, in the background again
         self.inline_rolls = False
         self._in_a_row = 0  # frames in a row that argue for the other way

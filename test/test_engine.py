@@ -505,6 +505,7 @@ def test_engine_lookahead_rolls_inline_while_frames_leave_no_idle_time(tiny_mode
         ahead.warm_up()
         assert not ahead.inline_rolls and ahead._last_end is None
 
+
 def test_engine_source_size_gives_boxes_in_the_source_pixels(tiny_model):
     frame = _frames(1)[0]
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000}
