@@ -207,8 +207,8 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
                                 lookahead=True, precision=precision)
     # as the node runs it: heads in parallel or in series and the ConvLSTM NCHW or
     # channels-last, whichever warm-up timed faster (the optimized engine chooses its layout)
-    heads = {'single_shot_lookahead': lookahead.warm_up(choose_heads=True, choose_layout=True),
-             'single_shot_optimized': optimized.warm_up(choose_heads=True, choose_layout=True)}
+    heads = {'lookahead': lookahead.warm_up(choose_heads=True, choose_layout=True),
+             'optimized': optimized.warm_up(choose_heads=True, choose_layout=True)}
     engines = (parallel, serial, optimized, lookahead)
     # the detectors alone see the row's pedestrians too: they decode and suppress as many
     detector_plain = _SceneDetector(model.detector)
@@ -348,10 +348,9 @@ def run_bench(config='edge', peds=(0, 1, 2, 4, 8, 16, 32), device='cpu', repeats
             'vgg16_crop_ms': crop_ms, 'stream_fps': throughput,
             # whether frames back to back left the lookahead engine rolling its windows inline
             'lookahead_inline_rolls_at_end': lookahead.inline_rolls,
-            **{f'{name}_heads': dict(heads[f'single_shot_{name}'],
-                                     parallel=(heads[f'single_shot_{name}']['parallel_ms'] <=
-                                               heads[f'single_shot_{name}']['serial_ms']),
-                                     parallel_at_end=engine.heads_parallel)
+            **{f'{name}_heads': dict(heads[name], parallel_at_end=engine.heads_parallel,
+                                     parallel=heads[name]['parallel_ms'] <=
+                                     heads[name]['serial_ms'])
                for name, engine in (('optimized', optimized), ('lookahead', lookahead))},
             'intent_layout': {name: dict(engine.layout_ms or {}, layout=engine.intent_layout)
                               for name, engine in (('single_shot_optimized', optimized),

@@ -551,8 +551,8 @@ class StreamingEngine:
         # frames back to back leave the steps ahead no idle time to run in: after
         # SWITCH_AFTER frames in a row that came while they still ran, the windows roll
         # inline, in the intention stage (on all the threads with the heads in series,
-        # :attr:`inline_rolls`); after
-        # SWITCH_AFTER frames in a row that left them the time, in the background again
+        # :attr:`inline_rolls`); after SWITCH_AFTER frames in a row that left them the
+        # time, in the background again
         self.inline_rolls = False
         self._in_a_row = 0  # frames in a row that argue for the other way
         self._last_end = None  # when the last frame's result came out, perf_counter seconds
@@ -733,9 +733,10 @@ class StreamingEngine:
         t = self.gates.capacity
         rolling = RollingWindows(self.model.intent, t, self.rolling.batch, memory_format)
         x_gates = torch.zeros((1,) + tuple(self.gates.data.shape[1:]), device=self.device)
+        x_gates = x_gates.contiguous(memory_format=memory_format)
         with torch.inference_mode():
             for frame in range(1, t):
-                rolling.roll(x_gates.contiguous(memory_format=memory_format), frame)
+                rolling.roll(x_gates, frame)
         return rolling
 
     def _choose_layout(self, rounds):
