@@ -399,7 +399,12 @@ class FrameResult:
     :param detections: all classes' :class:`~pedmtl_ros.model.postprocess.Detections`
     :param intent_ready: whether the window was full, so intention is known
     :param buffer_fill: frames in the ring buffer
-    :param timings: ``{stage: (start, end)}`` in ``time.perf_counter`` seconds
+    :param timings: ``{stage: (start, end)}`` in ``time.perf_counter`` seconds. Every frame
+        has ``trunk``, ``detector``, ``heads`` (the detector's rest and the intention stage
+        together, as they ran) and ``associate``, and ``intent`` where it ran. Some have
+        ``ahead`` (the steps of the windows under way that ran in the background before
+        this frame, for it), ``ahead_wait`` (the frame's wait for them) and
+        ``roll_inline`` (those steps taken inside its intention stage instead)
     """
 
     pedestrians: tuple
@@ -548,6 +553,7 @@ class StreamingEngine:
         self._ahead_started = None  # when they were submitted, in perf_counter seconds
         self._ahead_span = None  # the (start, end) of the steps the current frame used
         self._ahead_wait = None  # the (start, end) of the current frame's wait for them
+        self._roll_span = None  # the (start, end) of the current frame's inline roll
         # frames back to back leave the steps ahead no idle time to run in: after
         # SWITCH_AFTER frames in a row that came while they still ran, the windows roll
         # inline, in the intention stage (on all the threads with the heads in series,
@@ -645,7 +651,8 @@ class StreamingEngine:
         if self.rolling is not None and (not self.lookahead or self.inline_rolls):
             start = time.perf_counter()
             self.rolling.roll(newest, frame)  # the other windows' steps, here and now
-            self._learn('roll_inline', (start, time.perf_counter()))
+            self._roll_span = (start, time.perf_counter())
+            self._learn('roll_inline', self._roll_span)
         return logits
 
     def _schedule_ahead(self):
@@ -917,6 +924,8 @@ class StreamingEngine:
             self._learn('ahead', timings['ahead'])
         if self._ahead_wait is not None:
             timings['ahead_wait'], self._ahead_wait = self._ahead_wait, None
+        if self._roll_span is not None:  # inside the intention stage
+            timings['roll_inline'], self._roll_span = self._roll_span, None
         with torch.inference_mode():
             start = time.perf_counter()
             detections = detections_from_raw(outputs[0], self.detector, tuple(source_size),

@@ -11,7 +11,8 @@ from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.engine import StreamingEngine
 from pedmtl_ros.ros.conversions import (cloud_to_table, INTENT_FIELDS, make_header, rgb_to_image,
                                         stamp_to_seconds)
-from pedmtl_ros.ros.detector_node import (FASTDDS_DEFAULT_SEGMENT, INPUT_DEPTH,
+from pedmtl_ros.ros.detector_node import (engine_stage_summary, ENGINE_STAGES,
+                                          FASTDDS_DEFAULT_SEGMENT, INPUT_DEPTH,
                                           large_image_warning, NewestDue, PARAMETERS,
                                           timing_summary, WorkerOnly)
 import pytest
@@ -657,6 +658,21 @@ def test_timing_summary_overhead_is_latency_minus_engine():
             summary['output_ms_p50']) == (9.0, 1.0, 2.5, 3.0)
     assert all(math.isnan(v) for v in timing_summary([]).values())
     assert timing_summary([]).keys() == summary.keys()
+
+
+def test_engine_stage_summary_takes_each_stage_over_the_frames_that_ran_it():
+    stages = [{'trunk': 20.0, 'heads': 10.0, 'ahead': 30.0},
+              {'trunk': 22.0, 'heads': 12.0, 'ahead': 31.0, 'ahead_wait': 5.0},
+              {'trunk': 30.0, 'heads': 16.0, 'roll_inline': 6.0}]
+    summary = engine_stage_summary(stages)
+    assert summary['engine_trunk_ms_p50'] == 22.0 and summary['engine_heads_ms_p50'] == 12.0
+    # a frame without a stage does not count as 0 ms of it
+    assert summary['engine_ahead_ms_p50'] == 30.5
+    assert summary['engine_ahead_wait_ms_p50'] == 5.0
+    assert summary['engine_roll_inline_ms_p50'] == 6.0
+    assert summary.keys() == {f'engine_{stage}_ms_p50' for stage in ENGINE_STAGES}
+    assert all(math.isnan(v) for v in engine_stage_summary([]).values())
+    assert engine_stage_summary([]).keys() == summary.keys()
 
 
 def test_large_image_warning_only_for_fastdds_defaults_and_big_frames():

@@ -484,6 +484,14 @@ def test_engine_lookahead_rolls_inline_while_frames_leave_no_idle_time(tiny_mode
             assert got.keys() == want.keys() and want
             if a.intent_ready:
                 assert max(abs(got[c] - want[c]) for c in want) < 1e-5
+            # the frame's timings say where its windows rolled: inside its intention stage
+            # (without lookahead always), or not at all (in the background)
+            for result, inline in ((a, True), (b, ahead.inline_rolls)):
+                assert ('roll_inline' in result.timings) == inline
+                if inline:
+                    (begin, end), (start, stop) = (result.timings['intent'],
+                                                   result.timings['roll_inline'])
+                    assert begin <= start <= stop <= end
             return ahead.inline_rolls
         # back to back: the first frame had no steps ahead; each after it came while they ran,
         # and from the switch-th of those the windows roll inline, in no background thread

@@ -59,6 +59,17 @@ def test_summarize_flags_memory_growth():
                         {'received': '200', 'dropped': '20', 'overhead_ms_p50': '1.50'})
     assert summary['rss_growth'] == pytest.approx(0.2)
     assert summary['node_overhead_ms_p50'] == 1.5 and math.isnan(summary['node_engine_ms_p50'])
+    # the engine's stages only as the node reported them; its counts 0 when it reported none
+    assert 'node_engine_trunk_ms_p50' not in summary
+    assert summary['node_frames_rolled_inline'] == 0
+    assert summary['node_frames_waited_for_steps_ahead'] == 0
+    stages = summarize(samples, arrivals, np.full(100, 30.0), 600, 20, 30.0, 0.0,
+                       {'engine_trunk_ms_p50': '21.50', 'engine_ahead_ms_p50': 'nan',
+                        'frames_rolled_inline': '7', 'frames_waited_for_steps_ahead': '3'})
+    assert stages['node_engine_trunk_ms_p50'] == 21.5
+    assert math.isnan(stages['node_engine_ahead_ms_p50'])
+    assert stages['node_frames_rolled_inline'] == 7
+    assert stages['node_frames_waited_for_steps_ahead'] == 3
     assert not summary['rss_ok'] and summary['latency_ok']
     assert summary['drop_rate_busy'] == pytest.approx(0.1)
     assert summary['output_fraction'] == pytest.approx(100 / 600)
@@ -188,6 +199,14 @@ def test_run_soak_streams_through_the_node(tmp_path):
     # the viewer's subscription makes the node annotate and publish its frames too
     assert summary['annotated_images_received'] > 20
     assert 0 < summary['node_engine_ms_p50'] <= summary['node_latency_ms_p50']
+    # the engine's stages: without lookahead its windows roll inline on every frame, and no
+    # frame waits for steps ahead (the counts as of the node's last diagnostics, each second)
+    for stage in ('trunk', 'heads', 'roll_inline'):
+        assert 0 < summary[f'node_engine_{stage}_ms_p50'] < summary['node_engine_ms_p50']
+    assert math.isnan(summary['node_engine_ahead_ms_p50'])
+    assert math.isnan(summary['node_engine_ahead_wait_ms_p50'])
+    assert summary['node_frames_waited_for_steps_ahead'] == 0
+    assert 20 < summary['node_frames_rolled_inline'] <= summary['clouds_received']
     assert len(record['per_second']['rss_mb']) == 6
     assert len(record['per_second']['processing_ms']) == 6
     # the host's share, each second and in all

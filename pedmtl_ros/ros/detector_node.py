@@ -51,6 +51,8 @@ InvalidHandle = _rclpy.InvalidHandle
 TIMING_WINDOW = 600
 # the parts of a frame's pipeline latency, in order (see timing_summary)
 LATENCY_PARTS = ('transport', 'handoff', 'decode', 'engine', 'output')
+# the engine's stages that /diagnostics summarises (see engine_stage_summary)
+ENGINE_STAGES = ('trunk', 'heads', 'ahead', 'ahead_wait', 'roll_inline')
 # Fast DDS's default shared-memory segment of a participant, in bytes
 FASTDDS_DEFAULT_SEGMENT = 512 * 1024
 # images the input history holds while the worker runs a frame: the worker drains them after
@@ -263,10 +265,13 @@ class DetectorNode(Node):
         self.tracker = IoUTracker()
         self.camera_info = None
         self.input = NewestDue()
-        self.stats = {'processed': 0, 'bad': 0, 'resets': 0,
-                      'processing_ms': math.nan, 'latency_ms': math.nan, 'last_input': None}
-        # (pipeline latency, engine time) of the last frames, for percentiles: bounded
+        self.stats = {'processed': 0, 'bad': 0, 'resets': 0, 'ahead_waits': 0,
+                      'inline_rolls': 0, 'processing_ms': math.nan, 'latency_ms': math.nan,
+                      'last_input': None}
+        # (pipeline latency, its parts) and the engine's stages of the last frames, for
+        # percentiles: bounded
         self.timings = deque(maxlen=TIMING_WINDOW)
+        self.engine_stages = deque(maxlen=TIMING_WINDOW)
         self._timings_lock = threading.Lock()  # the worker appends, the timer reads
         self._warned = {}
         self._large_reported = set()  # 'input', 'annotated': each warned about once
@@ -506,9 +511,14 @@ class DetectorNode(Node):
         parts = ((received - stamp) * 1e3, (taken - received_perf) * 1e3,
                  (start - taken) * 1e3, (engine_end - start) * 1e3,
                  (published - engine_end) * 1e3)
+        stages = {name: (end - begin) * 1e3 for name, (begin, end) in result.timings.items()
+                  if name in ENGINE_STAGES}
         with self._timings_lock:
             self.timings.append((self.stats['latency_ms'],) + parts)
+            self.engine_stages.append(stages)
         self.stats['processed'] += 1
+        self.stats['ahead_waits'] += 'ahead_wait' in stages
+        self.stats['inline_rolls'] += 'roll_inline' in stages
         if self.image_pub.get_subscription_count():
             if rgb.shape[:2] != tuple(size):  # decoded reduced: drawn at the camera's size
                 rgb = cv2.resize(rgb, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
@@ -574,10 +584,13 @@ class DetectorNode(Node):
                   'received': str(self.input.received), 'dropped': str(self.input.dropped),
                   'processed': str(s['processed']), 'skipped_by_rate': str(self.input.skipped),
                   'bad_input': str(s['bad']), 'window_resets': str(s['resets']),
+                  'frames_waited_for_steps_ahead': str(s['ahead_waits']),
+                  'frames_rolled_inline': str(s['inline_rolls']),
                   'buffer_fill': f'{len(self.engine.ring)}/{self.engine.ring.capacity}'}
         with self._timings_lock:
-            recent = list(self.timings)
+            recent, stages = list(self.timings), list(self.engine_stages)
         values.update({k: f'{v:.2f}' for k, v in timing_summary(recent).items()})
+        values.update({k: f'{v:.2f}' for k, v in engine_stage_summary(stages).items()})
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
@@ -624,6 +637,30 @@ def timing_summary(timings):
                'overhead_ms_p50': float(np.percentile(latency - parts['engine'], 50))}
     summary.update({f'{part}_ms_p50': float(np.percentile(values, 50))
                     for part, values in parts.items() if part != 'engine'})
+    return summary
+
+
+def engine_stage_summary(stages):
+    """
+    Summarise the engine's stages of the last frames for ``/diagnostics``.
+
+    They tell a frame that computed longer from one that waited (see
+    :class:`~pedmtl_ros.engine.FrameResult`): ``trunk``; ``heads``, the detector's rest and
+    the intention stage together; and, with lookahead, ``ahead``, the background steps of the
+    windows under way that ran for the frame before it came, and ``ahead_wait``, its wait for
+    them; ``roll_inline``, those steps taken inside the intention stage instead. A stage's
+    median is over the frames that have it.
+
+    :param stages: ``[{stage: ms}, ...]``, one dict per published frame, with the stages of
+        :data:`ENGINE_STAGES` it ran
+    :returns: ``{'engine_<stage>_ms_p50': ms}`` for each stage of :data:`ENGINE_STAGES`, NaN
+        where no frame had it
+    """
+    summary = {}
+    for stage in ENGINE_STAGES:
+        values = [frame[stage] for frame in stages if stage in frame]
+        summary[f'engine_{stage}_ms_p50'] = (float(np.percentile(values, 50)) if values
+                                             else math.nan)
     return summary
 
 

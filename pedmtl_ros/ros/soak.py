@@ -391,8 +391,11 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
     :param processing: ``{'t', 'ms'}`` lists: each diagnostics message's arrival (seconds
         since the start) and the node's processing time of its last frame (engine and output)
     :returns: a JSON-ready dict with the figures, the node's own timings of its last frames
-        (``node_latency_ms_p50`` ... ``node_overhead_ms_p50`` and the overhead's parts
-        ``node_transport_ms_p50`` ... ``node_output_ms_p50``, from its diagnostics) and
+        (``node_latency_ms_p50`` ... ``node_overhead_ms_p50``, the overhead's parts
+        ``node_transport_ms_p50`` ... ``node_output_ms_p50``, the engine's stages
+        ``node_engine_trunk_ms_p50`` ... where the node reports them, and over the whole run
+        ``node_frames_waited_for_steps_ahead`` and ``node_frames_rolled_inline``; all from
+        its diagnostics) and
         ``rss_ok`` / ``latency_ok``. ``latency_ok`` holds when the last third's latency p95
         is at most ``latency_bound_ms``: :data:`DRIFT_BAR` times the first third's, times
         ``processing_drift`` (1 when the node's processing times are too few to split into
@@ -420,6 +423,12 @@ def summarize(samples, arrivals, latencies, sent, seconds, rate_hz, warmup_s, di
                    for key in ('latency_ms_p50', 'latency_ms_p95', 'engine_ms_p50',
                                'overhead_ms_p50', 'transport_ms_p50', 'handoff_ms_p50',
                                'decode_ms_p50', 'output_ms_p50')}
+    # the engine's stages, as the node names them (engine_trunk_ms_p50, ...), and its frames
+    # that waited for the steps ahead or took them inline
+    node_timing.update({f'node_{key}': float(value) for key, value in diagnostics.items()
+                        if key.startswith('engine_') and key.endswith('_ms_p50')})
+    node_timing.update({f'node_{key}': int(diagnostics.get(key, 0) or 0)
+                        for key in ('frames_waited_for_steps_ahead', 'frames_rolled_inline')})
     return {
         'seconds': seconds, 'rate_hz': rate_hz, 'warmup_s': warmup_s, 'images_sent': sent,
         'clouds_received': len(latencies),
