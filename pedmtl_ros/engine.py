@@ -768,7 +768,9 @@ class StreamingEngine:
         Run a window of blank frames through every path a frame may take, then reset.
 
         The first frames of each thread allocate its working memory and oneDNN's kernels;
-        here they do so before the camera's first frame, and the resident set stays flat after.
+        here they do so before the camera's first frame, and the resident set stays flatter
+        after. With ``lookahead`` that includes ``rounds`` frames with the windows rolled
+        inline (:attr:`inline_rolls`) each way the heads may run.
         Call it from the thread that will call :meth:`process`, and load the model and build
         the engine there too: parallel torch work on a second thread gives the process a
         second OpenMP pool, and libgomp, managing more threads than cores, then throttles its
@@ -823,6 +825,19 @@ class StreamingEngine:
             self.costs['heads_parallel'] = chosen['parallel_ms'] / 1e3
             self.costs['heads_series'] = chosen['serial_ms'] / 1e3
             self._choosing, self._since_other = True, 0
+        if self.lookahead:
+            # frames back to back roll the windows inline: that path too, each way the heads
+            # may run. Its thread allocates the windows' states there, and the heads in
+            # parallel put it on a pool thread (27 and 44 MB more resident in one
+            # measurement, BENCHMARKS.md, session 28). Not timed: the heads' means stay
+            choosing, self._choosing = self._choosing, False
+            kept = self.heads_parallel
+            for parallel in (False, True) if self.pool is not None else (False,):
+                self.heads_parallel = parallel
+                for _ in range(rounds):
+                    self.inline_rolls, self._in_a_row = True, 0
+                    self.process(frame)
+            self.heads_parallel, self._choosing = kept, choosing
         # the warm-up's frames waited for their steps ahead: the camera's decide from here
         self.inline_rolls, self._in_a_row, self._last_end = False, 0, None
         self.reset()

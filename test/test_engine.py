@@ -638,11 +638,24 @@ def test_engine_warm_up_runs_every_path_and_changes_nothing(tiny_model, monkeypa
             threads.add(threading.current_thread().name)
             return trunk(x)
         monkeypatch.setattr(warm.detector, 'trunk', named_trunk)
+        roll, rolled_in = warm.rolling.roll, set()
+
+        def named_roll(x_gates, frame):
+            rolled_in.add(threading.current_thread().name)
+            return roll(x_gates, frame)
+        monkeypatch.setattr(warm.rolling, 'roll', named_roll)
+        parallel = warm.heads_parallel
         warm.warm_up()
         # the caller's thread and the trunk's own thread ran it; the ring is empty again
         assert threads == {threading.current_thread().name, 'pedmtl-trunk_0'}
         assert len(warm.ring) == 0 and len(warm.gates) == 0 and warm._ahead is None
-        assert None not in (warm.costs['trunk'], warm.costs['ahead'])
+        assert None not in (warm.costs['trunk'], warm.costs['ahead'], warm.costs['roll_inline'])
+        # the windows rolled in the background, and inline with the heads in series (the
+        # caller's thread) and in parallel (a head's thread); the camera's frames start in the
+        # background, the heads as they were
+        assert {threading.current_thread().name, 'pedmtl-ahead_0'} < rolled_in
+        assert any(name.startswith('pedmtl-head') for name in rolled_in)
+        assert not warm.inline_rolls and warm.heads_parallel == parallel
         for frame in frames:
             a, b = cold.process(frame), warm.process(frame)
             assert a.buffer_fill == b.buffer_fill and a.intent_ready == b.intent_ready
@@ -680,6 +693,9 @@ def test_engine_warm_up_chooses_the_faster_heads_and_keeps_the_outputs(tiny_mode
         assert serial.warm_up(choose_heads=True) is None and not serial.heads_parallel
         timed = chosen.warm_up(choose_heads=True, rounds=3)
         assert timed['parallel_ms'] > 0 and timed['serial_ms'] > 0
+        # the running means start from the timed frames (not the untimed inline ones after)
+        assert chosen.costs['heads_parallel'] == timed['parallel_ms'] / 1e3
+        assert chosen.costs['heads_series'] == timed['serial_ms'] / 1e3
         assert chosen.heads_parallel == (timed['parallel_ms'] <= timed['serial_ms'])
         assert len(chosen.ring) == 0 and len(chosen.gates) == 0
         for want_parallel in (True, False):  # either way, the same outputs
