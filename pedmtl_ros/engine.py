@@ -829,11 +829,14 @@ class StreamingEngine:
             # frames back to back roll the windows inline: that path too, each way the heads
             # may run. Its thread allocates the windows' states there, and the heads in
             # parallel put it on a pool thread (27 and 44 MB more resident in one
-            # measurement, BENCHMARKS.md, session 28). Not timed: the heads' means stay
+            # measurement, BENCHMARKS.md, session 28). The heads' means stay as timed; the
+            # inline roll's, which the way back to the background weighs, is that of the
+            # heads' kept way
             choosing, self._choosing = self._choosing, False
             kept = self.heads_parallel
-            for parallel in (False, True) if self.pool is not None else (False,):
+            for parallel in (not kept, kept) if self.pool is not None else (kept,):
                 self.heads_parallel = parallel
+                self.costs['roll_inline'] = None
                 for _ in range(rounds):
                     self.inline_rolls, self._in_a_row = True, 0
                     self.process(frame)

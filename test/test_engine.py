@@ -638,13 +638,13 @@ def test_engine_warm_up_runs_every_path_and_changes_nothing(tiny_model, monkeypa
             threads.add(threading.current_thread().name)
             return trunk(x)
         monkeypatch.setattr(warm.detector, 'trunk', named_trunk)
-        roll, rolled_in = warm.rolling.roll, set()
+        roll, rolled_in = warm.rolling.roll, []
 
         def named_roll(x_gates, frame):
-            rolled_in.add(threading.current_thread().name)
+            rolled_in.append(threading.current_thread().name)
             return roll(x_gates, frame)
         monkeypatch.setattr(warm.rolling, 'roll', named_roll)
-        parallel = warm.heads_parallel
+        warm.heads_parallel = parallel = False  # heads in series, as warm-up chooses here
         warm.warm_up()
         # the caller's thread and the trunk's own thread ran it; the ring is empty again
         assert threads == {threading.current_thread().name, 'pedmtl-trunk_0'}
@@ -653,9 +653,11 @@ def test_engine_warm_up_runs_every_path_and_changes_nothing(tiny_model, monkeypa
         # the windows rolled in the background, and inline with the heads in series (the
         # caller's thread) and in parallel (a head's thread); the camera's frames start in the
         # background, the heads as they were
-        assert {threading.current_thread().name, 'pedmtl-ahead_0'} < rolled_in
+        assert {threading.current_thread().name, 'pedmtl-ahead_0'} < set(rolled_in)
         assert any(name.startswith('pedmtl-head') for name in rolled_in)
         assert not warm.inline_rolls and warm.heads_parallel == parallel
+        # the last inline rolls ran the heads' kept way: the inline roll's mean is theirs
+        assert rolled_in[-1].startswith('pedmtl-head') == parallel
         for frame in frames:
             a, b = cold.process(frame), warm.process(frame)
             assert a.buffer_fill == b.buffer_fill and a.intent_ready == b.intent_ready
