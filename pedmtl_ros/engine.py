@@ -28,7 +28,11 @@ from pedmtl_ros.model.multitask import associate, intention_probs
 import torch
 
 COST_RATE = 0.2  # how fast the running means of stage times follow the last frames
-RECHECK_EVERY = 50  # after warm_up(choose_heads=True), every 50th frame runs the other heads
+RECHECK_EVERY = 50  # after warm_up(choose_heads=True), the 50th frame runs the other heads
+# after a recheck that kept the choice, the next comes twice as many frames later, up to this
+# (at 10 fps about 5 min): one recheck of a way 5 times slower every 50 frames delayed the
+# frames after it and cost latency at 10 Hz (BENCHMARKS.md, session 28)
+RECHECK_MAX = 3200
 SWITCH_AFTER = 3  # frames in a row before lookahead rolls the windows inline, or back
 ROLL_BATCH = 7  # windows per batched step of RollingWindows (BENCHMARKS.md, session 27)
 BACKGROUND_NICE = 19  # the steps ahead's thread: the lowest priority, it yields to every other
@@ -575,6 +579,7 @@ class StreamingEngine:
             self._set_layout('packed' if self.packed_intent_layers else 'nchw')
         self.layout_ms = None
         self._since_other = 0  # frames since the heads last ran the way not chosen
+        self._recheck_every = RECHECK_EVERY  # frames between those rechecks
         # the thread that built the engine: frames run on another are warned about, once
         self._built_on, self._thread_warned = threading.get_ident(), False
 
@@ -784,8 +789,9 @@ class StreamingEngine:
             threads than beside that step. Without, on a CPU with AVX2 alone, the two heads
             on one thread each ran slower than in series on both (BENCHMARKS.md, session
             26). The choice stays open: later frames keep a running mean of the heads' time
-            the chosen way, one in ``RECHECK_EVERY`` times them the other way, and the faster
-            way is kept
+            the chosen way, the ``RECHECK_EVERY``-th times them the other way, and the faster
+            way is kept. A recheck that keeps the choice doubles the frames to the next, up to
+            ``RECHECK_MAX``; a change of the choice brings them back to ``RECHECK_EVERY``
         :param rounds: frames timed each way
         :param choose_layout: with ``optimize``, first time a frame's intention work (with
             ``lookahead``, the steps ahead and the frame's own step) with the ConvLSTM NCHW
@@ -820,11 +826,12 @@ class StreamingEngine:
             chosen = {'parallel_ms': 1e3 * statistics.median(times[True]),
                       'serial_ms': 1e3 * statistics.median(times[False])}
             self.heads_parallel = chosen['parallel_ms'] <= chosen['serial_ms']
-            # the frames go on timing the heads, and one in RECHECK_EVERY runs them the
-            # other way: the running means start from these medians
+            # the frames go on timing the heads, and now and then one runs them the other
+            # way: the running means start from these medians
             self.costs['heads_parallel'] = chosen['parallel_ms'] / 1e3
             self.costs['heads_series'] = chosen['serial_ms'] / 1e3
             self._choosing, self._since_other = True, 0
+            self._recheck_every = RECHECK_EVERY
         if self.lookahead:
             # frames back to back roll the windows inline: that path too, each way the heads
             # may run. Its thread allocates the windows' states there, and the heads in
@@ -917,7 +924,7 @@ class StreamingEngine:
         settled = self._choosing and ready and not beside and 'ahead_wait' not in timings
         if settled:
             self._since_other += 1
-            if self._since_other >= RECHECK_EVERY:  # now and then, the other way once
+            if self._since_other >= self._recheck_every:  # now and then, the other way once
                 self._since_other, parallel = 0, not parallel
         start = time.perf_counter()
         if parallel:
@@ -931,12 +938,16 @@ class StreamingEngine:
             # the heads' time each way, from frames that did not wait for the steps ahead:
             # the chosen way's running mean, and the other way's last recheck as it is (a
             # choice made on a busy start heals at the next recheck); the faster is kept
-            name = 'heads_parallel' if parallel else 'heads_series'
-            if parallel == self.heads_parallel:
+            name, was = 'heads_parallel' if parallel else 'heads_series', self.heads_parallel
+            if parallel == was:
                 self._learn(name, timings['heads'])
             else:
                 self.costs[name] = timings['heads'][1] - timings['heads'][0]
             self.heads_parallel = self.costs['heads_parallel'] <= self.costs['heads_series']
+            if self.heads_parallel != was:  # a new choice: the other way soon again
+                self._recheck_every = RECHECK_EVERY
+            elif parallel != was:  # a recheck that kept it: the next one later
+                self._recheck_every = min(2 * self._recheck_every, RECHECK_MAX)
         if self._ahead_span is not None:
             timings['ahead'], self._ahead_span = self._ahead_span, None  # ran before this frame
             self._learn('ahead', timings['ahead'])

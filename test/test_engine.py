@@ -761,6 +761,42 @@ def test_engine_with_packed_cells_has_no_layout_to_choose(tiny_model):
         assert engine.layout_ms is None and engine.intent_layout == 'packed'
 
 
+def test_engine_heads_rechecks_back_off_while_the_choice_holds(tiny_model, monkeypatch):
+    import pedmtl_ros.engine as engine_module
+    monkeypatch.setattr(engine_module, 'RECHECK_EVERY', 2)
+    monkeypatch.setattr(engine_module, 'RECHECK_MAX', 8)
+    t = tiny_model.config.seq_len
+    frames = iter(_frames(t - 1 + 22 + 14))
+    with StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0, optimize=True,
+                         lookahead=True) as engine:
+        rest, ways, delay = engine.detector.rest, [], {True: 0.02, False: 0.0}
+
+        def slowed_rest(cache):  # the detector's rest, slowed the way (parallel or not) asked
+            in_pool = threading.current_thread().name.startswith('pedmtl-head')
+            ways.append(in_pool)
+            threading.Event().wait(delay[in_pool])
+            return rest(cache)
+        monkeypatch.setattr(engine.detector, 'rest', slowed_rest)
+        engine.warm_up(choose_heads=True, rounds=2)
+        assert not engine.heads_parallel  # 20 ms slower in parallel
+
+        def run(count):
+            ways.clear()
+            for _ in range(count):
+                engine.process(next(frames))
+                engine.wait_ahead()  # no frame waits for the steps ahead: each times the heads
+            return list(ways)
+        run(t - 1)  # a window filling times nothing
+        # each recheck in parallel keeps series: the next comes 2, 4, then 8 frames later
+        assert [i for i, way in enumerate(run(22)) if way] == [1, 5, 13, 21]
+        # series turns 10 ms slower, parallel fast: 8 frames on, the recheck in parallel
+        # changes the choice, and the other way is rechecked 2 frames on again; series is
+        # still slower there, so the next is 4 frames later
+        delay.update({True: 0.0, False: 0.01})
+        assert run(14) == [False] * 7 + [True] * 2 + [False] + [True] * 3 + [False]
+        assert engine.heads_parallel
+
+
 def test_engine_heads_choice_is_rechecked_and_heals(tiny_model, monkeypatch):
     import pedmtl_ros.engine as engine_module
     monkeypatch.setattr(engine_module, 'RECHECK_EVERY', 4)
