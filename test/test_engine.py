@@ -769,7 +769,7 @@ def test_engine_heads_rechecks_back_off_while_the_choice_holds(tiny_model, monke
     frames = iter(_frames(t - 1 + 22 + 14))
     with StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0, optimize=True,
                          lookahead=True) as engine:
-        rest, ways, delay = engine.detector.rest, [], {True: 0.02, False: 0.0}
+        rest, ways, delay = engine.detector.rest, [], {True: 0.05, False: 0.0}
 
         def slowed_rest(cache):  # the detector's rest, slowed the way (parallel or not) asked
             in_pool = threading.current_thread().name.startswith('pedmtl-head')
@@ -778,7 +778,7 @@ def test_engine_heads_rechecks_back_off_while_the_choice_holds(tiny_model, monke
             return rest(cache)
         monkeypatch.setattr(engine.detector, 'rest', slowed_rest)
         engine.warm_up(choose_heads=True, rounds=2)
-        assert not engine.heads_parallel  # 20 ms slower in parallel
+        assert not engine.heads_parallel  # 50 ms slower in parallel
 
         def run(count):
             ways.clear()
@@ -789,10 +789,11 @@ def test_engine_heads_rechecks_back_off_while_the_choice_holds(tiny_model, monke
         run(t - 1)  # a window filling times nothing
         # each recheck in parallel keeps series: the next comes 2, 4, then 8 frames later
         assert [i for i, way in enumerate(run(22)) if way] == [1, 5, 13, 21]
-        # series turns 10 ms slower, parallel fast: 8 frames on, the recheck in parallel
-        # changes the choice, and the other way is rechecked 2 frames on again; series is
-        # still slower there, so the next is 4 frames later
-        delay.update({True: 0.0, False: 0.01})
+        # series turns 20 ms slower (its running mean stays under the 50 ms of parallel's
+        # last recheck), parallel fast: 8 frames on, the recheck in parallel changes the
+        # choice, and the other way is rechecked 2 frames on again; series is still slower
+        # there, so the next is 4 frames later
+        delay.update({True: 0.0, False: 0.02})
         assert run(14) == [False] * 7 + [True] * 2 + [False] + [True] * 3 + [False]
         assert engine.heads_parallel
 
@@ -801,7 +802,7 @@ def test_engine_heads_choice_is_rechecked_and_heals(tiny_model, monkeypatch):
     import pedmtl_ros.engine as engine_module
     monkeypatch.setattr(engine_module, 'RECHECK_EVERY', 4)
     t = tiny_model.config.seq_len
-    frames = _frames(t + 12)
+    frames = _frames(t + 16)
     with StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0, optimize=True,
                          lookahead=True) as engine:
         engine.warm_up(choose_heads=True, rounds=2)
@@ -827,11 +828,12 @@ def test_engine_heads_choice_is_rechecked_and_heals(tiny_model, monkeypatch):
         assert engine.costs['heads_parallel'] < 1.0
         assert engine.heads_parallel == (engine.costs['heads_parallel']
                                          <= engine.costs['heads_series'])
-        for frame in frames[4:12]:
+        for frame in frames[4:16]:
             engine.process(frame)
             engine.wait_ahead()
-        # every fourth frame ran the way not chosen at the time: both ways keep being timed
-        assert len(ways) == 12 and True in ways[4:] and False in ways[4:]
+        # the way not chosen at the time ran again, 4 frames on or, where the recheck kept
+        # the choice, 8: both ways keep being timed
+        assert len(ways) == 16 and True in ways[4:] and False in ways[4:]
 
 
 def test_engine_warns_once_when_frames_run_on_another_thread(tiny_model, recwarn):
