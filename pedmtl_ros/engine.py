@@ -7,8 +7,8 @@ ConvLSTM head over the buffered window run in two threads at once, and each dete
 pedestrian takes the intention of its own grid cell and anchor. Until ``T`` frames are
 buffered, intention is unknown. Optimized, the engine keeps the windows under way
 (:class:`RollingWindows`): each frame ends one window with a last step and advances the
-other ``T - 1`` by one step together, in batches. With ``lookahead`` that batched step runs
-in a background thread between frames, so a frame waits for one step. No ROS here.
+other ``T - 1`` by one step together, in batches. With ``lookahead`` those batched steps run
+in background threads between frames, so a frame waits for one step. No ROS here.
 """
 
 from concurrent.futures import ThreadPoolExecutor, wait as futures_wait
@@ -101,6 +101,18 @@ def background_thread(threads, nice=BACKGROUND_NICE):
     except (AttributeError, OSError):
         return False
     return True
+
+
+def available_cores():
+    """
+    Count the cores this process may run on.
+
+    :returns: the CPUs in its affinity mask where the system tells it, else all of them
+    """
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def prepare_detector(detector, dtype, input_shape, device):
@@ -336,15 +348,22 @@ class RollingWindows:
                              f'(last frame rolled in: {self.frame})')
         return self.head.advance([x_gates], self._slot(frame % self.slots), self.h_gates)
 
-    def roll(self, x_gates, frame):
+    def roll(self, x_gates, frame, executor=None):
         """
         Advance every window under way by a frame, the one that starts with it among them.
 
-        A frame whose number does not follow the last one's starts the windows anew.
+        A frame whose number does not follow the last one's starts the windows anew. With an
+        executor, the batches after the first take their step on its threads while the
+        caller takes the first's: the batches share nothing, so each thread's arithmetic is
+        that of the one-thread roll. Either way the states advance only once every batch has
+        taken its step: a batch that fails leaves them unadvanced, and its error is raised
+        after the other batches are done.
 
         :param x_gates: the frame's first-layer input projection, ``[1, 4 * hidden[0], H',
             W']``
         :param frame: its number
+        :param executor: a ``concurrent.futures`` executor for the batches after the first
+            (``None``: all on the caller)
         """
         if self.states is None or self.frame != frame - 1:
             self.reset()
@@ -356,12 +375,26 @@ class RollingWindows:
             for h, c in self._slot(frame % self.slots):
                 h.zero_()
                 c.zero_()
-        self.states = [self.head.advance([x_gates], states) for states in self.states]
+        if executor is None or len(self.states) == 1:
+            self.states = [self.head.advance([x_gates], states) for states in self.states]
+        else:
+            futures = [executor.submit(self._advance_batch, x_gates, states)
+                       for states in self.states[1:]]
+            try:
+                first = self.head.advance([x_gates], self.states[0])
+            finally:
+                futures_wait(futures)  # none still runs when this returns or raises
+            self.states = [first] + [future.result() for future in futures]
         self.frame, self.count = frame, self.count + 1
         self.h_gates = None
         if self.count >= self.slots:
             # the next window to end: its hidden projections, before its last input comes
             self.h_gates = self.head.hidden_gates(self._slot((frame + 1) % self.slots))
+
+    def _advance_batch(self, x_gates, states):
+        # one batch's step on an executor's thread: inference mode is kept per thread
+        with torch.inference_mode():
+            return self.head.advance([x_gates], states)
 
     def _slot(self, slot):
         # each layer's (h, c) of one window, [1, hidden[l], H', W'] views of its batch
@@ -537,15 +570,24 @@ class StreamingEngine:
         self.pool = ThreadPoolExecutor(2, thread_name_prefix='pedmtl-head',
                                        initializer=torch.set_num_threads,
                                        initargs=(self.head_threads,)) if parallel else None
-        # the steps of the windows under way run here, on one thread: their small
-        # convolutions gained little from two, and the rest stay free for the
-        # middleware and the camera between frames; at the lowest priority
-        # (:func:`background_thread`), so they never hold up a frame's result
+        # the steps of the windows under way run here, at the lowest priority
+        # (:func:`background_thread`), so they never hold up a frame's result. Their small
+        # convolutions gained little from a second intra-op thread, but their batches share
+        # nothing: each batch after the first takes its step on a helper thread of its own,
+        # one intra-op thread each, up to one per core besides the first (on the 2-core AMD
+        # EPYC the shipped weights' two batches took 24-26 ms on two threads against 40-47
+        # on one, BENCHMARKS.md, session 29)
         self.lookahead = lookahead
         self.ahead_pool = ThreadPoolExecutor(1, thread_name_prefix='pedmtl-ahead',
                                              initializer=background_thread,
                                              initargs=(self.head_threads,)) \
             if lookahead else None
+        helpers = 0 if self.rolling is None or self.device.type != 'cpu' else min(
+            math.ceil(self.rolling.slots / self.rolling.batch) - 1, available_cores() - 1)
+        self.ahead_helpers = ThreadPoolExecutor(helpers, thread_name_prefix='pedmtl-ahead-batch',
+                                                initializer=background_thread,
+                                                initargs=(self.head_threads,)) \
+            if lookahead and helpers > 0 else None
         # a frame that comes while those steps still run may run its trunk here, on another
         # thread, beside them (one thread of its own, so that one heap arena
         # grows to the trunk's working memory, once, in warm_up)
@@ -593,7 +635,7 @@ class StreamingEngine:
     def close(self):
         """Stop the head threads."""
         self._drop_ahead()
-        for name in ('pool', 'ahead_pool', 'trunk_pool'):
+        for name in ('pool', 'ahead_pool', 'ahead_helpers', 'trunk_pool'):
             if getattr(self, name) is not None:
                 getattr(self, name).shutdown(wait=True)
                 setattr(self, name, None)
@@ -676,7 +718,8 @@ class StreamingEngine:
         # its input's
         with torch.inference_mode():
             start = time.perf_counter()
-            (self.rolling if rolling is None else rolling).roll(x_gates, frame)
+            (self.rolling if rolling is None else rolling).roll(x_gates, frame,
+                                                                self.ahead_helpers)
             return start, time.perf_counter()
 
     def wait_ahead(self):

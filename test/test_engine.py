@@ -1,5 +1,6 @@
 """The streaming engine: ring-buffer order, unknown intention, parallel heads."""
 
+from concurrent.futures import ThreadPoolExecutor
 import copy
 import math
 import os
@@ -8,8 +9,8 @@ import threading
 from conftest import needs_bf16, randomize_bn, tiny_config
 import numpy as np
 from pedmtl_ros.config import INTENT_UNKNOWN
-from pedmtl_ros.engine import BACKGROUND_NICE, background_thread, FeatureRing, pin_malloc, \
-    RollingWindows, StreamingEngine
+from pedmtl_ros.engine import available_cores, BACKGROUND_NICE, background_thread, \
+    FeatureRing, pin_malloc, RollingWindows, StreamingEngine
 from pedmtl_ros.model.convlstm import ConvLSTMHead
 from pedmtl_ros.model.multitask import MultitaskNet
 import pytest
@@ -125,6 +126,57 @@ def test_rolling_windows_finish_each_window_as_the_whole_window(batch):
     # T - 1 windows under way, in batches of at most ``batch``
     assert sum(states[0][0].shape[0] for states in rolling.states) == t - 1
     assert all(states[0][0].shape[0] <= batch for states in rolling.states)
+
+
+def test_rolling_windows_roll_batches_on_an_executor_as_on_one_thread():
+    head, stream = _rolling_case()
+    serial, split = RollingWindows(head, 6, 2), RollingWindows(head, 6, 2)  # batches 2, 2, 1
+    on, advance = [], split._advance_batch
+
+    def recorded(x_gates, states):
+        on.append(threading.current_thread().name)
+        return advance(x_gates, states)
+    split._advance_batch = recorded
+    with ThreadPoolExecutor(2, thread_name_prefix='helper') as pool, torch.inference_mode():
+        for frame, x_gates in enumerate(stream, start=1):
+            assert split.ready(frame) == serial.ready(frame) == (frame >= 6)
+            if frame >= 6:
+                got = head.readout(split.finish(x_gates, frame))
+                torch.testing.assert_close(got, head.readout(serial.finish(x_gates, frame)),
+                                           atol=1e-6, rtol=1e-5)
+            serial.roll(x_gates, frame)
+            split.roll(x_gates, frame, pool)
+            assert (split.frame, split.count) == (serial.frame, serial.count)
+            for ours, theirs in zip(split.states, serial.states):
+                for got, want in zip(ours, theirs):
+                    torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-5)
+    # the batches after the first, on the executor's threads; the first on the caller's
+    assert len(on) == 2 * len(stream) and all(name.startswith('helper') for name in on)
+
+
+@pytest.mark.parametrize('failing', ['caller', 'helper'])
+def test_rolling_windows_fail_unadvanced_after_every_batch_is_done(failing, monkeypatch):
+    head, stream = _rolling_case()
+    rolling = RollingWindows(head, 4, 2)  # batches of 2 and 1
+    advance, done = head.advance, []
+
+    def advance_or_fail(gates, states=None, h_gates=None):
+        mine = 'caller' if threading.current_thread() is threading.main_thread() else 'helper'
+        if mine == 'helper':
+            threading.Event().wait(0.2)  # the caller's batch ends first
+        if mine == failing:
+            raise RuntimeError(f'{mine} batch failed')
+        done.append(mine)
+        return advance(gates, states, h_gates)
+    with ThreadPoolExecutor(1) as pool, torch.inference_mode():
+        rolling.roll(stream[0], 1, pool)
+        before = rolling.states
+        monkeypatch.setattr(head, 'advance', advance_or_fail)
+        with pytest.raises(RuntimeError, match=f'{failing} batch failed'):
+            rolling.roll(stream[1], 2, pool)
+        # raised only after the other batch had taken its step, and nothing advanced
+        assert done == ['caller' if failing == 'helper' else 'helper']
+        assert rolling.states is before and (rolling.frame, rolling.count) == (1, 1)
 
 
 def test_rolling_windows_start_anew_after_a_gap_or_reset():
@@ -413,9 +465,15 @@ def test_check_precision_warns_where_bfloat16_is_emulated(monkeypatch, recwarn):
                 assert not warned
 
 
-@pytest.mark.parametrize('overrides', [{}, {'lstm_input_kernel': 1, 'lstm_deep_input_kernel': 1}])
-def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model, overrides,
-                                                                     background_steps):
+@pytest.mark.parametrize('overrides,batch', [({}, None), ({}, 2),
+                                             ({'lstm_input_kernel': 1,
+                                               'lstm_deep_input_kernel': 1}, None)])
+def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model, overrides, batch,
+                                                                     background_steps,
+                                                                     monkeypatch):
+    import pedmtl_ros.engine as engine_module
+    if batch is not None:  # the windows under way in batches of 2 and 1 (T = 4)
+        monkeypatch.setattr(engine_module, 'ROLL_BATCH', batch)
     tiny_model = _variant(tiny_model, overrides)
     frames = _frames(12)
     kwargs = {'conf_threshold': 0.0, 'nms_threshold': 1.0, 'max_detections': 1000,
@@ -454,7 +512,14 @@ def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model,
         assert batches == math.ceil((t - 1) / ahead.rolling.batch)
         assert len(threads) == len(ahead.model.intent.cells) * (batches + 1)
         assert all(name.startswith('pedmtl-ahead') for name in threads)
-    assert ahead.ahead_pool is None and ahead._ahead is None  # closed
+        # each batch after the first on a helper thread of its own, up to one per core
+        # besides the first
+        helpers = min(batches - 1, available_cores() - 1)
+        assert ahead.ahead_helpers is None if helpers == 0 else \
+            ahead.ahead_helpers._max_workers == helpers
+        on_helpers = sum(name.startswith('pedmtl-ahead-batch') for name in threads)
+        assert on_helpers == (len(ahead.model.intent.cells) * (batches - 1) if helpers else 0)
+    assert ahead.ahead_pool is None and ahead.ahead_helpers is None and ahead._ahead is None
     with pytest.raises(ValueError, match='lookahead needs optimize'):
         StreamingEngine(tiny_model, lookahead=True)
 
@@ -470,11 +535,11 @@ def test_engine_lookahead_rolls_inline_while_frames_leave_no_idle_time(tiny_mode
             StreamingEngine(tiny_model, lookahead=True, **kwargs) as ahead:
         roll, rolled_in = ahead.rolling.roll, []
 
-        def slow_roll(x_gates, frame):
+        def slow_roll(x_gates, frame, executor=None):
             rolled_in.append(threading.current_thread().name)
             if rolled_in[-1].startswith('pedmtl-ahead'):
                 threading.Event().wait(0.1)  # the steps ahead outlast the next frame's wait
-            return roll(x_gates, frame)
+            return roll(x_gates, frame, executor)
         monkeypatch.setattr(ahead.rolling, 'roll', slow_roll)
 
         def both(frame):
@@ -575,10 +640,10 @@ def test_engine_lookahead_runs_the_trunk_beside_steps_with_long_to_run(tiny_mode
         assert ahead.costs['trunk_beside'] is None  # every frame came after the steps
         roll, trunk, rest = ahead.rolling.roll, ahead.detector.trunk, ahead.detector.rest
 
-        def slow_roll(x_gates, frame):
+        def slow_roll(x_gates, frame, executor=None):
             if frame == t:  # the steps of the frame before the timed one's, slow
                 threading.Event().wait(0.5)
-            return roll(x_gates, frame)
+            return roll(x_gates, frame, executor)
         monkeypatch.setattr(ahead.rolling, 'roll', slow_roll)
         whole.process(frames[t - 1])
         ahead.process(frames[t - 1])  # its slow steps ahead, under way when the frame comes
@@ -640,9 +705,9 @@ def test_engine_warm_up_runs_every_path_and_changes_nothing(tiny_model, monkeypa
         monkeypatch.setattr(warm.detector, 'trunk', named_trunk)
         roll, rolled_in = warm.rolling.roll, []
 
-        def named_roll(x_gates, frame):
+        def named_roll(x_gates, frame, executor=None):
             rolled_in.append(threading.current_thread().name)
-            return roll(x_gates, frame)
+            return roll(x_gates, frame, executor)
         monkeypatch.setattr(warm.rolling, 'roll', named_roll)
         warm.heads_parallel = parallel = False  # heads in series, as warm-up chooses here
         warm.warm_up()
@@ -849,15 +914,18 @@ def test_engine_warns_once_when_frames_run_on_another_thread(tiny_model, recwarn
     assert len(warned) == 1 and 'another thread than the one that built the engine' in warned[0]
 
 
-def test_engine_helper_threads_run_on_one_intra_op_thread(tiny_model):
+def test_engine_helper_threads_run_on_one_intra_op_thread(tiny_model, monkeypatch):
     # one OpenMP team in the process, the caller's: a second throttles them all (BENCHMARKS.md)
+    import pedmtl_ros.engine as engine_module
+    monkeypatch.setattr(engine_module, 'ROLL_BATCH', 2)  # two batches: a helper for the second
     before = torch.get_num_threads()
     torch.set_num_threads(4)
     try:
         with StreamingEngine(tiny_model, optimize=True, lookahead=True) as engine:
+            pools = [engine.pool, engine.ahead_pool, engine.trunk_pool, engine.ahead_helpers]
+            assert (engine.ahead_helpers is None) == (available_cores() == 1)
             inside = {pool.submit(torch.get_num_threads).result()
-                      for pool in (engine.pool, engine.ahead_pool, engine.trunk_pool)
-                      for _ in range(4)}
+                      for pool in pools if pool is not None for _ in range(4)}
             assert engine.head_threads == 1 and inside == {1}
             assert torch.get_num_threads() == 4  # the caller's own count is untouched
     finally:
@@ -869,7 +937,9 @@ def _niceness():
 
 
 @pytest.mark.skipif(not hasattr(os, 'setpriority'), reason='no per-thread priorities here')
-def test_background_thread_lowers_only_its_own_priority(tiny_model):
+def test_background_thread_lowers_only_its_own_priority(tiny_model, monkeypatch):
+    import pedmtl_ros.engine as engine_module
+    monkeypatch.setattr(engine_module, 'ROLL_BATCH', 2)  # two batches: a helper for the second
     before, mine = torch.get_num_threads(), _niceness()
     seen = {}
 
@@ -885,6 +955,8 @@ def test_background_thread_lowers_only_its_own_priority(tiny_model):
     with StreamingEngine(tiny_model, optimize=True, lookahead=True) as engine:
         # the steps ahead run at the lowest priority; the heads and the trunk beside them do not
         assert engine.ahead_pool.submit(_niceness).result() == max(mine, BACKGROUND_NICE)
+        if engine.ahead_helpers is not None:  # so do the helpers for their batches
+            assert engine.ahead_helpers.submit(_niceness).result() == max(mine, BACKGROUND_NICE)
         assert engine.trunk_pool.submit(_niceness).result() == mine
         assert engine.pool.submit(_niceness).result() == mine
 
