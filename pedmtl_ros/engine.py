@@ -567,16 +567,21 @@ class StreamingEngine:
         # (heads in series or in parallel, the trunk beside the steps or after them) see it.
         self.head_threads = 1
         self.heads_parallel = parallel  # warm_up(choose_heads=True) may change it
-        self.pool = ThreadPoolExecutor(2, thread_name_prefix='pedmtl-head',
-                                       initializer=torch.set_num_threads,
-                                       initargs=(self.head_threads,)) if parallel else None
+        # each head on a thread of its own, always the same: a pool's two threads took
+        # either head, and a thread that rolled the windows inline (their states allocated
+        # on its heap, which keeps them) for the first time after warm-up stepped the
+        # resident set up by 7-10 MB (BENCHMARKS.md, session 29)
+        self.head_pools = {name: ThreadPoolExecutor(1, thread_name_prefix=f'pedmtl-head-{name}',
+                                                    initializer=torch.set_num_threads,
+                                                    initargs=(self.head_threads,))
+                           for name in ('detector', 'intent')} if parallel else None
         # the steps of the windows under way run here, at the lowest priority
         # (:func:`background_thread`), so they never hold up a frame's result. Their small
         # convolutions gained little from a second intra-op thread, but their batches share
         # nothing: each batch after the first takes its step on a helper thread of its own,
         # one intra-op thread each, up to one per core besides the first (on the 2-core AMD
-        # EPYC the shipped weights' two batches took 24-26 ms on two threads against 40-47
-        # on one, BENCHMARKS.md, session 29)
+        # EPYC, in the node at 10 Hz, the shipped weights' two batches took 34-38 ms on two
+        # threads against 37-48 on one, BENCHMARKS.md, session 29)
         self.lookahead = lookahead
         self.ahead_pool = ThreadPoolExecutor(1, thread_name_prefix='pedmtl-ahead',
                                              initializer=background_thread,
@@ -635,7 +640,10 @@ class StreamingEngine:
     def close(self):
         """Stop the head threads."""
         self._drop_ahead()
-        for name in ('pool', 'ahead_pool', 'ahead_helpers', 'trunk_pool'):
+        for pool in (self.head_pools or {}).values():
+            pool.shutdown(wait=True)
+        self.head_pools = None
+        for name in ('ahead_pool', 'ahead_helpers', 'trunk_pool'):
             if getattr(self, name) is not None:
                 getattr(self, name).shutdown(wait=True)
                 setattr(self, name, None)
@@ -857,7 +865,7 @@ class StreamingEngine:
         if self.trunk_pool is not None:
             self.trunk_pool.submit(self._trunk, frame, {}).result()
         chosen = None
-        if choose_heads and self.pool is not None:
+        if choose_heads and self.head_pools is not None:
             self._choosing = False
             times = {True: [], False: []}
             for index in range(2 * rounds + 2):
@@ -878,13 +886,13 @@ class StreamingEngine:
         if self.lookahead:
             # frames back to back roll the windows inline: that path too, each way the heads
             # may run. Its thread allocates the windows' states there, and the heads in
-            # parallel put it on a pool thread (27 and 44 MB more resident in one
+            # parallel put it on the intention's head thread (27 and 44 MB more resident in one
             # measurement, BENCHMARKS.md, session 28). The heads' means stay as timed; the
             # inline roll's, which the way back to the background weighs, is that of the
             # heads' kept way
             choosing, self._choosing = self._choosing, False
             kept = self.heads_parallel
-            for parallel in (not kept, kept) if self.pool is not None else (kept,):
+            for parallel in (not kept, kept) if self.head_pools is not None else (kept,):
                 self.heads_parallel = parallel
                 self.costs['roll_inline'] = None
                 for _ in range(rounds):
@@ -945,8 +953,9 @@ class StreamingEngine:
         if self._ahead is not None and not self._ahead.done():
             beside = self._trunk_beside_pays()
             if beside:
-                # the steps ahead run on one thread: the trunk takes another beside them,
-                # and the intention stage waits for them before its one step
+                # the steps ahead run at the lowest priority: the trunk takes a thread of
+                # its own beside them, and the intention stage waits for them before its one
+                # step
                 trunk = self.trunk_pool.submit(self._trunk, image, timings)
                 tap, cache, ready, window = trunk.result()
             else:
@@ -961,7 +970,7 @@ class StreamingEngine:
             jobs.append(('intent', self._intent_from_gates, tap))
         elif ready:
             jobs.append(('intent', self._intent_head, window))
-        parallel = self.pool is not None and self.heads_parallel
+        parallel = self.head_pools is not None and self.heads_parallel
         # frames of a full window whose steps ahead were done before their trunk (so their
         # intention stage cannot wait for them either) time the heads
         settled = self._choosing and ready and not beside and 'ahead_wait' not in timings
@@ -971,7 +980,7 @@ class StreamingEngine:
                 self._since_other, parallel = 0, not parallel
         start = time.perf_counter()
         if parallel:
-            futures = [self.pool.submit(self._timed, name, timings, fn, arg)
+            futures = [self.head_pools[name].submit(self._timed, name, timings, fn, arg)
                        for name, fn, arg in jobs]
             outputs = [future.result() for future in futures]
         else:

@@ -277,12 +277,15 @@ def test_engine_heads_run_concurrently(tiny_model):
     engine = StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0)
     barrier = threading.Barrier(2, timeout=10)
     rest, intent = engine.detector.rest, engine._intent_head
+    ran_on = {'detector': set(), 'intent': set()}
 
     def rest_waits(cache):
+        ran_on['detector'].add(threading.current_thread().name)
         barrier.wait()  # returns only while the other head is in flight too
         return rest(cache)
 
     def intent_waits(window):
+        ran_on['intent'].add(threading.current_thread().name)
         barrier.wait()
         return intent(window)
 
@@ -290,12 +293,13 @@ def test_engine_heads_run_concurrently(tiny_model):
         for frame in _frames(tiny_model.config.seq_len - 1):
             engine.process(frame)  # fill the window: from now on both heads run every frame
         engine.detector.rest, engine._intent_head = rest_waits, intent_waits
-        results = [engine.process(f) for f in _frames(2)]
+        results = [engine.process(f) for f in _frames(8)]
     finally:
         engine.close()
     det, aux = results[-1].timings['detector'], results[-1].timings['intent']
     assert max(det[0], aux[0]) < min(det[1], aux[1])  # the intervals overlap
-    assert threading.current_thread().name not in ('pedmtl-head_0', 'pedmtl-head_1')
+    # each head on one thread of its own, every frame (where it allocates stays put)
+    assert ran_on == {'detector': {'pedmtl-head-detector_0'}, 'intent': {'pedmtl-head-intent_0'}}
 
 
 def test_engine_serial_heads_do_not_overlap_and_agree(tiny_model):
@@ -922,7 +926,8 @@ def test_engine_helper_threads_run_on_one_intra_op_thread(tiny_model, monkeypatc
     torch.set_num_threads(4)
     try:
         with StreamingEngine(tiny_model, optimize=True, lookahead=True) as engine:
-            pools = [engine.pool, engine.ahead_pool, engine.trunk_pool, engine.ahead_helpers]
+            pools = [*engine.head_pools.values(), engine.ahead_pool, engine.trunk_pool,
+                     engine.ahead_helpers]
             assert (engine.ahead_helpers is None) == (available_cores() == 1)
             inside = {pool.submit(torch.get_num_threads).result()
                       for pool in pools if pool is not None for _ in range(4)}
@@ -958,7 +963,8 @@ def test_background_thread_lowers_only_its_own_priority(tiny_model, monkeypatch)
         if engine.ahead_helpers is not None:  # so do the helpers for their batches
             assert engine.ahead_helpers.submit(_niceness).result() == max(mine, BACKGROUND_NICE)
         assert engine.trunk_pool.submit(_niceness).result() == mine
-        assert engine.pool.submit(_niceness).result() == mine
+        assert all(pool.submit(_niceness).result() == mine
+                   for pool in engine.head_pools.values())
 
 
 def test_pin_malloc_sets_both_thresholds_or_says_it_could_not():
