@@ -34,6 +34,13 @@ RECHECK_EVERY = 50  # after warm_up(choose_heads=True), the 50th frame runs the 
 # frames after it and cost latency at 10 Hz (BENCHMARKS.md, session 28)
 RECHECK_MAX = 3200
 SWITCH_AFTER = 3  # frames in a row before lookahead rolls the windows inline, or back
+# rolling inline, the way back weighs the steps ahead's running mean from before the switch,
+# which nothing times again; after this many frames in a row inline the background is tried
+# (a trial that falls back inline within TRIAL_FRAMES doubles the wait, up to TRIAL_MAX): a
+# 30 Hz soak had stayed inline on 362 frames of 593 (BENCHMARKS.md, session 29)
+TRIAL_AFTER = 100
+TRIAL_FRAMES = 2 * SWITCH_AFTER
+TRIAL_MAX = 3200
 ROLL_BATCH = 7  # windows per batched step of RollingWindows (BENCHMARKS.md, session 27)
 BACKGROUND_NICE = 19  # the steps ahead's thread: the lowest priority, it yields to every other
 # the detector's arithmetic: float32 (the reference), or bfloat16, which oneDNN runs on the
@@ -609,9 +616,13 @@ class StreamingEngine:
         # SWITCH_AFTER frames in a row that came while they still ran, the windows roll
         # inline, in the intention stage (on all the threads with the heads in series,
         # :attr:`inline_rolls`); after SWITCH_AFTER frames in a row that left them the
-        # time, in the background again
+        # time, in the background again, and after TRIAL_AFTER frames in a row inline, the
+        # background once on trial
         self.inline_rolls = False
         self._in_a_row = 0  # frames in a row that argue for the other way
+        self._inline_frames = 0  # frames in a row rolled inline
+        self._trial_after = TRIAL_AFTER  # inline frames in a row before a trial
+        self._trial = None  # frames since a trial went to the background (None: no trial)
         self._last_end = None  # when the last frame's result came out, perf_counter seconds
         # running means of the trunk on all threads, the trunk beside the steps ahead, and
         # those steps, in seconds: whether a frame waits for the steps or runs beside them
@@ -901,6 +912,7 @@ class StreamingEngine:
             self.heads_parallel, self._choosing = kept, choosing
         # the warm-up's frames waited for their steps ahead: the camera's decide from here
         self.inline_rolls, self._in_a_row, self._last_end = False, 0, None
+        self._inline_frames, self._trial_after, self._trial = 0, TRIAL_AFTER, None
         self.reset()
         return chosen
 
@@ -1035,14 +1047,26 @@ class StreamingEngine:
         # the frame, would have left the background steps their time (their last running
         # mean, from before the switch) argues for the background
         if self.inline_rolls:
+            self._inline_frames += 1
+            if self._inline_frames > self._trial_after:  # a trial of the background
+                self.inline_rolls, self._in_a_row, self._trial = False, 0, 0
+                return
             idle = None if self._last_end is None else time.perf_counter() - self._last_end
             other = idle is not None and self.costs['ahead'] is not None and \
                 idle + (self.costs['roll_inline'] or 0.0) > self.costs['ahead']
         else:
             other = self._ahead is not None and not self._ahead.done()
+            if self._trial is not None:
+                self._trial += 1
+                if self._trial > TRIAL_FRAMES:  # it held: the steps ahead have their time
+                    self._trial, self._trial_after = None, TRIAL_AFTER
         self._in_a_row = self._in_a_row + 1 if other else 0
         if self._in_a_row >= SWITCH_AFTER:
-            self.inline_rolls, self._in_a_row = not self.inline_rolls, 0
+            if self.inline_rolls:  # back by the rule: it works, the trials start over
+                self._trial_after = TRIAL_AFTER
+            elif self._trial is not None:  # a trial that failed: the next one later
+                self._trial, self._trial_after = None, min(2 * self._trial_after, TRIAL_MAX)
+            self.inline_rolls, self._in_a_row, self._inline_frames = not self.inline_rolls, 0, 0
 
     def _intent_label(self, p_cross):
         if math.isnan(p_cross):

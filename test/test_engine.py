@@ -1,10 +1,11 @@
 """The streaming engine: ring-buffer order, unknown intention, parallel heads."""
 
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 import copy
 import math
 import os
 import threading
+import time
 
 from conftest import needs_bf16, randomize_bn, tiny_config
 import numpy as np
@@ -598,6 +599,42 @@ def test_engine_source_size_gives_boxes_in_the_source_pixels(tiny_model):
         for bad in ((480,), (0, 800)):
             with pytest.raises(ValueError, match='source_size'):
                 engine.process(frame, bad)
+
+
+def test_engine_lookahead_tries_the_background_again_and_backs_off(tiny_model, monkeypatch):
+    # the way back from inline rolls weighs a running mean nothing times while inline: a
+    # stale, high one is made here, and the engine still tries the background now and then
+    import pedmtl_ros.engine as engine_module
+    monkeypatch.setattr(engine_module, 'TRIAL_AFTER', 4)
+    monkeypatch.setattr(engine_module, 'TRIAL_MAX', 16)
+    switch, trial = engine_module.SWITCH_AFTER, engine_module.TRIAL_FRAMES
+    with StreamingEngine(tiny_model, optimize=True, lookahead=True) as engine:
+        engine.costs['ahead'] = 1e9  # no idle time argues for the background
+        engine.inline_rolls, engine._last_end = True, time.perf_counter()
+        running = Future()  # steps ahead still under way at every frame: the trial fails
+
+        def inline_frames(ahead):
+            # frames until the engine leaves inline rolls, the steps ahead as given
+            engine._ahead, frames = ahead, 0
+            while engine.inline_rolls and frames < 100:
+                engine._choose_rolls()
+                frames += 1
+            return frames - 1  # the frame that switched rolls in the background
+        waits = []
+        for _ in range(4):
+            waits.append(inline_frames(None))
+            engine._ahead = running
+            for _ in range(switch):  # the trial's frames came while the steps still ran
+                engine._choose_rolls()
+            assert engine.inline_rolls
+        assert waits == [4, 8, 16, 16]  # each failed trial doubles the wait, up to TRIAL_MAX
+        waits.append(inline_frames(None))  # a trial that holds: the steps have their time
+        for _ in range(trial + 1):
+            engine._choose_rolls()
+        assert not engine.inline_rolls and engine._trial is None
+        assert waits[-1] == 16 and engine._trial_after == 4  # the waits start over
+        running.set_result(None)
+        engine._ahead = None
 
 
 def test_engine_lookahead_failure_is_raised_once(tiny_model, monkeypatch, background_steps):
