@@ -577,7 +577,8 @@ class StreamingEngine:
         # each head on a thread of its own, always the same: a pool's two threads took
         # either head, and a thread that rolled the windows inline (their states allocated
         # on its heap, which keeps them) for the first time after warm-up stepped the
-        # resident set up by 7-10 MB (BENCHMARKS.md, session 29)
+        # resident set up (in the engine alone by 1-29 MB at the first such frames, 2 MB
+        # with a thread per head; BENCHMARKS.md, session 29)
         self.head_pools = {name: ThreadPoolExecutor(1, thread_name_prefix=f'pedmtl-head-{name}',
                                                     initializer=torch.set_num_threads,
                                                     initargs=(self.head_threads,))
