@@ -323,6 +323,15 @@ class RollingWindows:
         self.memory_format = memory_format
         self.reset()
 
+    @property
+    def batches(self):
+        """
+        Count the batches the windows under way take their steps in.
+
+        :returns: ``ceil((T - 1) / batch)``
+        """
+        return -(-self.slots // self.batch)
+
     def reset(self):
         """Forget the windows under way: the next frame starts them anew."""
         self.states = None  # per batch of slots, each layer's (h, c), [b, hidden, H', W']
@@ -596,7 +605,7 @@ class StreamingEngine:
                                              initargs=(self.head_threads,)) \
             if lookahead else None
         helpers = 0 if self.rolling is None or self.device.type != 'cpu' else min(
-            math.ceil(self.rolling.slots / self.rolling.batch) - 1, available_cores() - 1)
+            self.rolling.batches - 1, available_cores() - 1)
         self.ahead_helpers = ThreadPoolExecutor(helpers, thread_name_prefix='pedmtl-ahead-batch',
                                                 initializer=background_thread,
                                                 initargs=(self.head_threads,)) \
@@ -619,12 +628,7 @@ class StreamingEngine:
         # :attr:`inline_rolls`); after SWITCH_AFTER frames in a row that left them the
         # time, in the background again, and after TRIAL_AFTER frames in a row inline, the
         # background once on trial
-        self.inline_rolls = False
-        self._in_a_row = 0  # frames in a row that argue for the other way
-        self._inline_frames = 0  # frames in a row rolled inline
-        self._trial_after = TRIAL_AFTER  # inline frames in a row before a trial
-        self._trial = None  # frames since a trial went to the background (None: no trial)
-        self._last_end = None  # when the last frame's result came out, perf_counter seconds
+        self._start_roll_choice()
         # running means of the trunk on all threads, the trunk beside the steps ahead, and
         # those steps, in seconds: whether a frame waits for the steps or runs beside them
         self.costs = {'trunk': None, 'trunk_beside': None, 'ahead': None,
@@ -912,8 +916,7 @@ class StreamingEngine:
                     self.process(frame)
             self.heads_parallel, self._choosing = kept, choosing
         # the warm-up's frames waited for their steps ahead: the camera's decide from here
-        self.inline_rolls, self._in_a_row, self._last_end = False, 0, None
-        self._inline_frames, self._trial_after, self._trial = 0, TRIAL_AFTER, None
+        self._start_roll_choice()
         self.reset()
         return chosen
 
@@ -1041,6 +1044,15 @@ class StreamingEngine:
             self._schedule_ahead()
         self._last_end = time.perf_counter()
         return FrameResult(records, detections, ready, len(self.ring), timings)
+
+    def _start_roll_choice(self):
+        # where the windows roll, in the background, and the state _choose_rolls keeps
+        self.inline_rolls = False
+        self._in_a_row = 0  # frames in a row that argue for the other way
+        self._inline_frames = 0  # frames in a row rolled inline
+        self._trial_after = TRIAL_AFTER  # inline frames in a row before a trial
+        self._trial = None  # frames since a trial went to the background (None: no trial)
+        self._last_end = None  # when the last frame's result came out, perf_counter seconds
 
     def _choose_rolls(self):
         # as a frame comes: background steps that are still under way argue for inline rolls;

@@ -126,6 +126,7 @@ def test_rolling_windows_finish_each_window_as_the_whole_window(batch):
             rolling.roll(x_gates, frame)
     # T - 1 windows under way, in batches of at most ``batch``
     assert sum(states[0][0].shape[0] for states in rolling.states) == t - 1
+    assert len(rolling.states) == rolling.batches == math.ceil((t - 1) / batch)
     assert all(states[0][0].shape[0] <= batch for states in rolling.states)
 
 
@@ -222,6 +223,13 @@ def _variant(tiny_model, overrides):
     model = MultitaskNet(tiny_config(**overrides))
     randomize_bn(model)
     return model.eval()
+
+
+@pytest.fixture
+def two_batches(monkeypatch):
+    """Roll the tiny model's windows under way (T = 4) in two batches: a helper for the second."""
+    import pedmtl_ros.engine as engine_module
+    monkeypatch.setattr(engine_module, 'ROLL_BATCH', 2)
 
 
 @pytest.fixture
@@ -955,10 +963,8 @@ def test_engine_warns_once_when_frames_run_on_another_thread(tiny_model, recwarn
     assert len(warned) == 1 and 'another thread than the one that built the engine' in warned[0]
 
 
-def test_engine_helper_threads_run_on_one_intra_op_thread(tiny_model, monkeypatch):
+def test_engine_helper_threads_run_on_one_intra_op_thread(tiny_model, two_batches):
     # one OpenMP team in the process, the caller's: a second throttles them all (BENCHMARKS.md)
-    import pedmtl_ros.engine as engine_module
-    monkeypatch.setattr(engine_module, 'ROLL_BATCH', 2)  # two batches: a helper for the second
     before = torch.get_num_threads()
     torch.set_num_threads(4)
     try:
@@ -979,9 +985,7 @@ def _niceness():
 
 
 @pytest.mark.skipif(not hasattr(os, 'setpriority'), reason='no per-thread priorities here')
-def test_background_thread_lowers_only_its_own_priority(tiny_model, monkeypatch):
-    import pedmtl_ros.engine as engine_module
-    monkeypatch.setattr(engine_module, 'ROLL_BATCH', 2)  # two batches: a helper for the second
+def test_background_thread_lowers_only_its_own_priority(tiny_model, two_batches):
     before, mine = torch.get_num_threads(), _niceness()
     seen = {}
 
