@@ -272,7 +272,7 @@ def cmd_train(args):
                          keep_head=args.keep_head, weight_decay=args.weight_decay,
                          flip_windows=args.flip_windows, window_stride=args.window_stride,
                          intent_pool=args.intent_pool, iou_weight=args.iou_loss,
-                         anchor_assignment=args.anchor_assignment,
+                         anchor_assignment=args.anchor_assignment, ema=args.ema,
                          cache_dir=args.cache or '')
     result = train(args.root, args.out, config, init=args.init, resume=args.resume,
                    head_from=args.head_from)
@@ -549,6 +549,9 @@ def build_parser():
                        help="best: Darknet's (boxes of a frame may share a cell and anchor); "
                             'free: such a box takes the best anchor free in its cell '
                             "(default: the init checkpoint's, else best)")
+    train.add_argument('--ema', type=float, default=0.0,
+                       help='validate and keep as best a moving average of the weights with '
+                            'this decay, e.g. 0.995 (0: the weights themselves)')
     train.add_argument('--device', default='cpu')
     train.add_argument('--amp', action='store_true',
                        help='bfloat16 autocast on the CPU too (always on with cuda); fast on '

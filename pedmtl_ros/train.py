@@ -9,7 +9,9 @@ Three modes, as in the paper:
 - ``multitask``: end to end, region loss on each window's last frame plus the intention loss.
 
 A run directory holds ``last.safetensors`` (with the optimiser state, for ``--resume``),
-``best.safetensors`` (lowest validation loss), ``metrics.csv`` and ``curves.png``. Shuffling
+``best.safetensors`` (lowest validation loss), ``metrics.csv`` and ``curves.png``. With
+``--ema`` validation scores a moving average of the weights, which ``best.safetensors``
+holds; ``last.safetensors`` holds the trained weights and the average beside them. Shuffling
 and augmentation are seeded per epoch, so a resumed run repeats an uninterrupted one.
 
 Multi-GPU: ``torchrun --nproc_per_node=N -m pedmtl_ros.cli train ROOT --device cuda ...``
@@ -98,6 +100,9 @@ class TrainConfig:
         without AMX or AVX-512 BF16 emulates bfloat16 (7–8 times the float32 step on one
         with AVX2 alone), and the run warns of it
     :param cache_dir: where decoded frames are cached
+    :param ema: the decay of an exponential moving average of the trained module's weights
+        (:class:`WeightAverage`), which validation scores and ``best.safetensors`` holds
+        (0: none; the trained weights themselves)
     """
 
     mode: str
@@ -127,6 +132,7 @@ class TrainConfig:
     device: str = 'cpu'
     amp: bool = False
     cache_dir: str = ''
+    ema: float = 0.0
 
     def __post_init__(self):
         """
@@ -151,6 +157,8 @@ class TrainConfig:
             raise ValueError(f'window_stride must be >= 0, got {self.window_stride}')
         if not self.weight_decay >= 0:
             raise ValueError(f'weight_decay must be >= 0, got {self.weight_decay}')
+        if not 0 <= self.ema < 1:
+            raise ValueError(f'ema must lie in [0, 1), got {self.ema}')
         frame_step(self.fps)
 
 
@@ -265,6 +273,66 @@ def _all_mean(total, count, world, device):
         torch.distributed.all_reduce(both)
         total, count = both.tolist()
     return total / max(count, 1)
+
+
+class WeightAverage:
+    """
+    An exponential moving average of a module's weights, as YOLO trainers keep one.
+
+    It averages every floating-point tensor of the module's state dict, the batch-norm
+    statistics as well as the parameters. Early updates weigh the new weights more: the
+    ``n``-th update uses the decay ``min(decay, (1 + n) / (10 + n))``, so the average does
+    not keep the initial weights for the first thousand steps.
+
+    :param module: the trained module
+    :param decay: the most each update keeps of the average, in ``[0, 1)``
+    :param updates: updates done before (a resumed run's)
+    :param shadow: the average so far, ``{state-dict key: tensor}`` (``None``: the module's
+        weights now)
+    """
+
+    def __init__(self, module, decay, updates=0, shadow=None):
+        """Start the average at the module's weights, or at a stored one."""
+        self.decay, self.updates = decay, updates
+        state = module.state_dict()
+        if shadow is None:
+            shadow = {key: value.detach().clone() for key, value in state.items()
+                      if value.is_floating_point()}
+        self.shadow = {key: shadow[key].to(state[key].device) for key in shadow}
+
+    def rate(self):
+        """
+        Give the decay the next update uses.
+
+        :returns: ``min(decay, (1 + n) / (10 + n))`` after ``n`` updates
+        """
+        return min(self.decay, (1 + self.updates) / (10 + self.updates))
+
+    @torch.no_grad()
+    def update(self, module):
+        """
+        Move the average towards the module's weights after an optimiser step.
+
+        :param module: the trained module
+        """
+        keep = self.rate()
+        for key, value in module.state_dict().items():
+            if key in self.shadow:
+                self.shadow[key].lerp_(value.detach(), 1.0 - keep)
+        self.updates += 1
+
+    @torch.no_grad()
+    def swap(self, module):
+        """
+        Exchange the module's weights and the average, in place: twice restores both.
+
+        :param module: the trained module
+        """
+        for key, value in module.state_dict().items():
+            if key in self.shadow:
+                held = value.detach().clone()
+                value.copy_(self.shadow[key])
+                self.shadow[key].copy_(held)
 
 
 def _optimizer_tensors(optimizer):
@@ -399,6 +467,13 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     if world > 1:
         # a Darknet cfg may hold a layer no output reads: its parameters get no gradient
         net = torch.nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
+    average = None  # the weights validation scores and best.safetensors holds, with --ema
+    if config.ema:
+        stored = ({key[len('ema.'):]: value for key, value in loaded['tensors'].items()
+                   if key.startswith('ema.')} if resume else {})
+        average = WeightAverage(inner, config.ema,
+                                loaded['extra'].get('ema_updates', 0) if resume else 0,
+                                stored or None)
     use_amp = device.type == 'cuda' or config.amp
     if rank == 0 and config.amp and device.type == 'cpu' and not onednn.bf16_native():
         log('warning: --amp on a CPU without AMX or AVX-512 BF16: bfloat16 is emulated here '
@@ -522,11 +597,15 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 10.0)
             optimizer.step()
+            if average:
+                average.update(inner)
             losses.append(loss.item())
             if bar:
                 bar.update()
         if bar:
             bar.close()
+        if average:
+            average.swap(inner)  # validation scores the average, and best.safetensors holds it
         val_loss = evaluate_split('val')
         train_loss = _all_mean(sum(losses), len(losses), world, device)
         row = {'epoch': epoch + 1, 'train_loss': train_loss, 'val_loss': val_loss,
@@ -539,9 +618,15 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
             tensors, groups = _optimizer_tensors(optimizer)
             extra = {'train_config': asdict(config), 'epoch': epoch, 'history': rows,
                      'best_val_loss': best, 'optimizer_groups': groups, 'mode': config.mode}
-            save_checkpoint(out_dir / 'last.safetensors', model, config.fps, extra, tensors)
             if improved:
                 save_checkpoint(out_dir / 'best.safetensors', model, config.fps, extra)
+        if average:
+            average.swap(inner)  # the trained weights again, which last.safetensors resumes
+        if rank == 0:
+            if average:
+                extra['ema_updates'] = average.updates
+                tensors.update({f'ema.{key}': value for key, value in average.shadow.items()})
+            save_checkpoint(out_dir / 'last.safetensors', model, config.fps, extra, tensors)
             with open(out_dir / 'metrics.csv', 'w', newline='') as handle:
                 writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
                 writer.writeheader()

@@ -13,7 +13,7 @@ from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.model.box_coding import encode_targets
 from pedmtl_ros.model.multitask import MultitaskNet
 from pedmtl_ros.train import (_targets, assignment_order, learning_rate, rank_share, tap_keys,
-                              train, TrainConfig)
+                              train, TrainConfig, WeightAverage)
 import pytest
 import torch
 
@@ -100,8 +100,9 @@ def test_train_checkpoint_reloads_identically(tiny_set, tmp_path):
             assert torch.equal(x, y)
 
 
-def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path):
-    _, full, _ = _run(tiny_set, tmp_path, 'full', epochs=3, schedule='cosine')
+@pytest.mark.parametrize('ema', [0.0, 0.9])
+def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path, ema):
+    _, full, _ = _run(tiny_set, tmp_path, 'full', epochs=3, schedule='cosine', ema=ema)
 
     def killed_after_epoch_2(line):
         if line.startswith('epoch 2:'):
@@ -109,7 +110,8 @@ def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path):
 
     root, init, cache = tiny_set
     config = TrainConfig(mode='detector', epochs=3, batch_size=4, lr=3e-3, steps_per_epoch=6,
-                         val_samples=8, cache_dir=str(cache), patience=10, schedule='cosine')
+                         val_samples=8, cache_dir=str(cache), patience=10, schedule='cosine',
+                         ema=ema)
     with pytest.raises(KeyboardInterrupt):
         train(root, tmp_path / 'part', config, init=str(init), log=killed_after_epoch_2)
     assert load_checkpoint(tmp_path / 'part' / 'last.safetensors')['extra']['epoch'] == 1
@@ -121,6 +123,67 @@ def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path):
     for key, value in full['model'].state_dict().items():
         torch.testing.assert_close(resumed['model'].state_dict()[key], value, rtol=0, atol=0,
                                    msg=key)
+    averaged = sorted(k for k in full['tensors'] if k.startswith('ema.'))
+    assert bool(averaged) == bool(ema)
+    assert averaged == sorted(k for k in resumed['tensors'] if k.startswith('ema.'))
+    for key in averaged:
+        torch.testing.assert_close(resumed['tensors'][key], full['tensors'][key], rtol=0,
+                                   atol=0, msg=key)
+
+
+def test_weight_average_warms_up_then_keeps_its_decay():
+    module = torch.nn.Linear(2, 1)
+    with torch.no_grad():
+        module.weight.fill_(1.0)
+    average = WeightAverage(module, decay=0.3)
+    expected = 1.0
+    for step in range(4):
+        keep = min(0.3, (1 + step) / (10 + step))
+        assert average.rate() == pytest.approx(keep)
+        with torch.no_grad():
+            module.weight.add_(2.0)
+        average.update(module)
+        expected = keep * expected + (1 - keep) * module.weight[0, 0].item()
+        torch.testing.assert_close(average.shadow['weight'], torch.full((1, 2), expected))
+    assert average.updates == 4 and average.rate() == 0.3  # capped from the fourth
+
+
+def test_weight_average_swap_twice_restores_both():
+    module = torch.nn.BatchNorm1d(3)
+    average = WeightAverage(module, decay=0.9)
+    with torch.no_grad():
+        module.weight.fill_(2.0)
+        module.running_mean.fill_(5.0)
+    trained = {k: v.clone() for k, v in module.state_dict().items()}
+    shadow = {k: v.clone() for k, v in average.shadow.items()}
+    assert 'num_batches_tracked' not in shadow  # an integer buffer is not averaged
+    average.swap(module)
+    assert torch.equal(module.weight, shadow['weight'])
+    assert torch.equal(module.running_mean, shadow['running_mean'])
+    assert torch.equal(average.shadow['weight'], trained['weight'])
+    average.swap(module)
+    for key, value in module.state_dict().items():
+        assert torch.equal(value, trained[key]), key
+    for key, value in average.shadow.items():
+        assert torch.equal(value, shadow[key]), key
+
+
+@pytest.mark.parametrize('mode', ['detector', 'auxiliary'])
+def test_train_ema_keeps_the_average_as_best_and_the_trained_weights_as_last(tiny_set,
+                                                                             tmp_path, mode):
+    _, last, _ = _run(tiny_set, tmp_path, f'ema-{mode}', mode=mode, epochs=1, ema=0.9)
+    best = load_checkpoint(tmp_path / f'ema-{mode}' / 'best.safetensors')
+    module = {'detector': 'detector.', 'auxiliary': 'intent.'}[mode]
+    trained, kept = last['model'].state_dict(), best['model'].state_dict()
+    averaged = {k[len('ema.'):]: v for k, v in last['tensors'].items() if k.startswith('ema.')}
+    assert last['extra']['ema_updates'] == 6  # one per step
+    assert averaged and all(module + key in trained for key in averaged)
+    for key, value in averaged.items():
+        assert torch.equal(kept[module + key], value), key
+    assert any(not torch.equal(trained[module + k], v) for k, v in averaged.items())
+    for key, value in trained.items():  # the frozen or untrained rest is the same in both
+        if not key.startswith(module):
+            assert torch.equal(kept[key], value), key
 
 
 def test_train_auxiliary_builds_requested_head(tiny_set, tmp_path):
@@ -354,3 +417,6 @@ def test_train_config_validates():
         TrainConfig(mode='detector', iou_weight=-1.0)
     with pytest.raises(ValueError, match='anchor_assignment must be one of'):
         TrainConfig(mode='detector', anchor_assignment='nearest')
+    for decay in (-0.1, 1.0):
+        with pytest.raises(ValueError, match='ema must lie in'):
+            TrainConfig(mode='detector', ema=decay)
