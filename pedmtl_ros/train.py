@@ -280,9 +280,10 @@ class WeightAverage:
     An exponential moving average of a module's weights, as YOLO trainers keep one.
 
     It averages every floating-point tensor of the module's state dict, the batch-norm
-    statistics as well as the parameters. Early updates weigh the new weights more: the
-    ``n``-th update uses the decay ``min(decay, (1 + n) / (10 + n))``, so the average does
-    not keep the initial weights for the first thousand steps.
+    statistics as well as the parameters. Early updates weigh the new weights more: after
+    ``n`` updates the next uses the decay ``min(decay, (1 + n) / (10 + n))``, so the initial
+    weights keep under 1e-6 of the average after 30 updates, where a fixed decay of 0.995
+    would keep 0.86 of it.
 
     :param module: the trained module
     :param decay: the most each update keeps of the average, in ``[0, 1)``
