@@ -640,6 +640,11 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                 log(f'early stop: no validation improvement in {config.patience} epochs')
             break
     if world > 1:
+        # every rank at the end before any tears down; DDP's reducer holds the process group,
+        # so it goes first: a rank whose Gloo group outlived it to the interpreter's exit
+        # aborted there now and then ('terminate called without an active exception')
+        torch.distributed.barrier()
+        del net
         torch.distributed.destroy_process_group()
     if rank == 0:
         (out_dir / 'run.json').write_text(json.dumps({'config': asdict(config),
