@@ -640,9 +640,10 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                 log(f'early stop: no validation improvement in {config.patience} epochs')
             break
     if world > 1:
-        # every rank at the end before any tears down; DDP's reducer holds the process group,
-        # so it goes first: a rank whose Gloo group outlived it to the interpreter's exit
-        # aborted there now and then ('terminate called without an active exception')
+        # every rank at the end before any tears down, and DDP's reducer, which holds the
+        # process group, gone first: without both a rank aborted at exit now and then
+        # ('terminate called without an active exception': 2 of 60 two-rank runs, 0 of 145
+        # with both; which of the two it needs was not isolated)
         torch.distributed.barrier()
         del net
         torch.distributed.destroy_process_group()
