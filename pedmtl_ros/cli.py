@@ -269,7 +269,8 @@ def cmd_train(args):
                          lstm_hidden=_widths(args.lstm_hidden), lstm_kernel=args.lstm_kernel,
                          lstm_input_kernel=args.lstm_input_kernel,
                          lstm_deep_input_kernel=args.lstm_deep_input_kernel,
-                         keep_head=args.keep_head, weight_decay=args.weight_decay,
+                         keep_head=args.keep_head, fresh_head=args.fresh_head,
+                         weight_decay=args.weight_decay,
                          flip_windows=args.flip_windows, window_stride=args.window_stride,
                          intent_pool=args.intent_pool, iou_weight=args.iou_loss,
                          anchor_assignment=args.anchor_assignment, ema=args.ema,
@@ -519,7 +520,9 @@ def build_parser():
     train.add_argument('--val-samples', type=int, default=0, help='cap (0: all)')
     train.add_argument('--schedule', default='constant', choices=('constant', 'cosine'),
                        help='learning rate: constant, or cosine decay to 0 (constant)')
-    train.add_argument('--lstm-hidden', help='a fresh ConvLSTM head of these widths, e.g. 32,32')
+    train.add_argument('--lstm-hidden',
+                       help="a fresh ConvLSTM head of these widths, e.g. 32,32 (where --init's "
+                            'differ; see --fresh-head)')
     train.add_argument('--lstm-kernel', type=int, help='a fresh ConvLSTM head of this kernel')
     train.add_argument('--lstm-input-kernel', type=int,
                        help="a fresh ConvLSTM head with this kernel in its first layer's input "
@@ -532,6 +535,9 @@ def build_parser():
     train.add_argument('--keep-head', action='store_true',
                        help="start a fresh head from --init's where the shapes allow (kernels "
                             'centre-cropped or zero-padded) instead of at random')
+    train.add_argument('--fresh-head', action='store_true',
+                       help="start the head at random even where --init's has every head "
+                            'setting asked for (it is otherwise kept and trained on)')
     train.add_argument('--head-from',
                        help="start the ConvLSTM head from this checkpoint's where the shapes "
                             'allow (a trained head on the --init detector)')

@@ -80,6 +80,8 @@ class TrainConfig:
     :param keep_head: a fresh head, made because a head setting differs from the init
         checkpoint's, starts from that checkpoint's head where the shapes allow
         (:func:`~pedmtl_ros.model.convlstm.transfer_head`) instead of at random
+    :param fresh_head: start the head at random even where the init checkpoint's head has
+        every head setting of the run (which it otherwise keeps, and trains on from)
     :param intent_pool: the tapped-map pooling of a fresh head (``None``: as
         ``lstm_hidden``)
     :param flip_windows: mirror each training window of the ``auxiliary`` and ``multitask``
@@ -124,6 +126,7 @@ class TrainConfig:
     lstm_input_kernel: int = None
     lstm_deep_input_kernel: int = None
     keep_head: bool = False
+    fresh_head: bool = False
     intent_pool: int = None
     flip_windows: bool = False
     window_stride: int = 0
@@ -138,7 +141,8 @@ class TrainConfig:
         """
         Check the values.
 
-        :raises ValueError: for an unknown mode or schedule, or a non-positive size
+        :raises ValueError: for an unknown mode or schedule, a non-positive size, or a value out
+            of range or in contradiction with another
         """
         if self.mode not in MODES:
             raise ValueError(f'mode must be one of {MODES}, got {self.mode!r}')
@@ -157,6 +161,8 @@ class TrainConfig:
             raise ValueError(f'window_stride must be >= 0, got {self.window_stride}')
         if not self.weight_decay >= 0:
             raise ValueError(f'weight_decay must be >= 0, got {self.weight_decay}')
+        if self.fresh_head and self.keep_head:
+            raise ValueError('fresh_head and keep_head contradict each other: choose one')
         if not 0 <= self.ema < 1:
             raise ValueError(f'ema must lie in [0, 1), got {self.ema}')
         frame_step(self.fps)
@@ -377,6 +383,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     :returns: ``{'best_val_loss', 'epochs_run', 'best'}`` (the best checkpoint's path)
     :raises InputError: when the dataset lacks clips or annotations for a split
     :raises ValueError: for ``auxiliary`` without ``init``, or ``head_from`` with ``resume``
+        or ``fresh_head``
     """
     # --- setup ---------------------------------------------------------------------------
     rank, world = int(os.environ.get('RANK', 0)), int(os.environ.get('WORLD_SIZE', 1))
@@ -396,6 +403,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
             if getattr(config, key) is not None}
     if resume and head_from:
         raise ValueError('head_from starts a run; a resumed run has its head already')
+    if head_from and config.fresh_head:
+        raise ValueError('head_from and fresh_head contradict each other: choose one')
     head_source = None  # (a trained head the model's head starts from, the file it is in)
     if resume:
         loaded = load_checkpoint(resume)
@@ -407,13 +416,16 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         model = load_checkpoint(init)['model']
         changes = {key: value for key, value in head.items()
                    if getattr(model.config, key) != value}
-        if changes:
+        if changes or config.fresh_head:
             # the same detector, tapped elsewhere or with another head: a fresh head
             fresh = MultitaskNet(replace(model.config, **changes))
             fresh.detector.load_state_dict(model.detector.state_dict())
             if config.keep_head:
                 head_source = (model.intent, init)
             model = fresh
+        if rank == 0 and config.mode != 'detector' and not (head_from or config.keep_head):
+            log('head: fresh' if changes or config.fresh_head else
+                f"head: {init}'s, whose settings match (--fresh-head starts one at random)")
     elif config.mode == 'auxiliary':
         raise ValueError('auxiliary training freezes a trained detector: pass --init CK')
     else:

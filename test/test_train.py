@@ -242,6 +242,30 @@ def test_train_head_from_starts_the_head_from_another_checkpoint(tiny_set, tmp_p
                            load_checkpoint(init)['model'].intent.out.weight)
 
 
+@pytest.mark.parametrize('fresh', [False, True])
+def test_train_fresh_head_starts_at_random_where_init_has_the_settings(tiny_set, tmp_path,
+                                                                       fresh):
+    # the init's head has every setting asked for: it is kept unless fresh_head; lr 1e-12
+    # leaves the weights where the run started them
+    _, init, _ = tiny_set
+    name = f'fresh-{fresh}'
+    _, last, logs = _run(tiny_set, tmp_path, name, mode='auxiliary', epochs=1,
+                         steps_per_epoch=1, val_samples=2, lr=1e-12,
+                         lstm_hidden=load_checkpoint(init)['config'].lstm_hidden,
+                         fresh_head=fresh)
+    before = load_checkpoint(init)['model'].state_dict()
+    after = last['model'].state_dict()
+    heads = [k for k in before if k.startswith('intent.') and before[k].is_floating_point()]
+    same = [torch.allclose(before[k], after[k], rtol=0, atol=1e-8) for k in heads]
+    assert heads and (not any(same) if fresh else all(same))
+    assert [x for x in logs if x.startswith('head: ')] == (
+        ['head: fresh'] if fresh else
+        [f"head: {init}'s, whose settings match (--fresh-head starts one at random)"])
+    with pytest.raises(ValueError, match='head_from and fresh_head contradict'):
+        _run(tiny_set, tmp_path, 'both', mode='auxiliary', head_from=str(init),
+             fresh_head=True)
+
+
 def test_train_head_from_refuses_a_resumed_run(tiny_set, tmp_path):
     root, init, _ = tiny_set
     with pytest.raises(ValueError, match='head_from'):
@@ -417,6 +441,8 @@ def test_train_config_validates():
         TrainConfig(mode='detector', iou_weight=-1.0)
     with pytest.raises(ValueError, match='anchor_assignment must be one of'):
         TrainConfig(mode='detector', anchor_assignment='nearest')
+    with pytest.raises(ValueError, match='fresh_head and keep_head contradict'):
+        TrainConfig(mode='auxiliary', fresh_head=True, keep_head=True)
     for decay in (-0.1, 1.0):
         with pytest.raises(ValueError, match='ema must lie in'):
             TrainConfig(mode='detector', ema=decay)
