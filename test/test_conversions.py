@@ -6,14 +6,16 @@ import cv2
 import numpy as np
 from pedmtl_ros.errors import MessageError
 from pedmtl_ros.ros import conversions
-from pedmtl_ros.ros.conversions import (cloud_to_table, compressed_to_rgb, decode_compressed,
+from pedmtl_ros.ros.conversions import (cdr_stamp, cloud_to_table, compressed_from_cdr,
+                                        compressed_to_rgb, decode_compressed, image_from_cdr,
                                         image_to_rgb, make_header, rgb_to_image,
                                         seconds_to_stamp, stamp_to_seconds, table_to_cdr,
                                         table_to_cloud)
 from pedmtl_ros.schema import INTENT_DTYPE, intent_table
 import pytest
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
+from std_msgs.msg import Header
 
 
 def _rgb(h=5, w=7):
@@ -214,3 +216,77 @@ def test_table_to_cdr_is_the_serialised_cloud(frame_id, rows):
 def test_table_to_cdr_rejects_other_dtypes():
     with pytest.raises(ValueError, match='is not INTENT_DTYPE'):
         table_to_cdr(np.zeros(2, np.float32), make_header(1.0, 'camera'))
+
+
+@pytest.mark.parametrize('frame_id', ['', 'c', 'cam', 'camera', 'kamera_ü'])
+@pytest.mark.parametrize('encoding', ['rgb8', 'bgr8', 'mono8'])
+@pytest.mark.parametrize('pad', [0, 1])
+def test_image_from_cdr_reads_the_serialised_image(frame_id, encoding, pad):
+    # frame ids and encodings of every length modulo 4 (CDR alignment), a padded step
+    pixels = _rgb(3, 5)[..., 0] if encoding == 'mono8' else _rgb(3, 5)
+    msg = _image(pixels, encoding, pad)
+    msg.header = Header(stamp=seconds_to_stamp(1234.5678), frame_id=frame_id)
+    msg.is_bigendian = 1
+    view = image_from_cdr(serialize_message(msg))
+    assert view.header == msg.header
+    assert (view.height, view.width, view.encoding, view.is_bigendian, view.step) == (
+        msg.height, msg.width, msg.encoding, msg.is_bigendian, msg.step)
+    assert isinstance(view.data, memoryview) and bytes(view.data) == bytes(msg.data)
+    np.testing.assert_array_equal(image_to_rgb(view), image_to_rgb(msg))
+
+
+def test_image_from_cdr_reads_a_negative_stamp_and_the_stamp_alone():
+    msg = _image(_rgb(2, 2), 'rgb8')
+    msg.header.stamp.sec, msg.header.stamp.nanosec = -3, 250_000_000
+    data = serialize_message(msg)
+    assert image_from_cdr(data).header.stamp == msg.header.stamp
+    assert cdr_stamp(data) == pytest.approx(-2.75)
+    assert cdr_stamp(data[:11]) is None
+
+
+@pytest.mark.parametrize('frame_id', ['', 'cam', 'camera'])
+def test_compressed_from_cdr_reads_the_serialised_image(frame_id):
+    data = cv2.imencode('.png', _rgb())[1].tobytes()
+    msg = CompressedImage(header=Header(stamp=seconds_to_stamp(7.5), frame_id=frame_id),
+                          format='png', data=data)
+    view = compressed_from_cdr(serialize_message(msg))
+    assert (view.header, view.format, bytes(view.data)) == (msg.header, 'png', data)
+    np.testing.assert_array_equal(compressed_to_rgb(view), compressed_to_rgb(msg))
+
+
+@pytest.mark.parametrize('read, msg', [
+    (image_from_cdr, _image(_rgb(2, 3), 'bgr8')),
+    (compressed_from_cdr, CompressedImage(format='jpeg', data=b'\xff\xd8abc'))])
+def test_from_cdr_rejects_every_truncation_in_one_line(read, msg):
+    msg.header.frame_id = 'cam'
+    data = serialize_message(msg)
+    read(data)
+    for cut in range(len(data)):
+        with pytest.raises(MessageError) as info:
+            read(data[:cut])
+        assert '\n' not in str(info.value) and 'CDR' in str(info.value)
+
+
+@pytest.mark.parametrize('change, message', [
+    (lambda b: b[:12] + b'\xff\xff\xff\x7f' + b[16:], 'frame_id of 2147483647 bytes'),
+    (lambda b: b.replace(b'cam\x00', b'cam!'), 'frame_id without its terminating NUL'),
+    (lambda b: b.replace(b'cam\x00', b'c\xffm\x00'), 'frame_id not UTF-8'),
+    (lambda b: b.replace(b'\x05\x00\x00\x00bgr8\x00', b'\x00\x00\x00\x00bgr8\x00'),
+     'encoding without its terminating NUL')])
+def test_image_from_cdr_rejects_malformed_fields(change, message):
+    msg = _image(_rgb(2, 3), 'bgr8')
+    msg.header.frame_id = 'cam'
+    with pytest.raises(MessageError, match=message):
+        image_from_cdr(change(serialize_message(msg)))
+
+
+def test_image_from_cdr_leaves_other_encapsulations_to_the_middleware(monkeypatch):
+    msg = _image(_rgb(2, 3), 'rgb8')
+    data = b'\x00\x00' + serialize_message(msg)[2:]  # big-endian CDR's id
+    with pytest.raises(MessageError, match='Image CDR not readable'):
+        image_from_cdr(data)  # little-endian bytes under a big-endian id
+    seen = []
+    monkeypatch.setattr(conversions, 'deserialize_message',
+                        lambda raw, kind: seen.append((raw, kind)) or msg)
+    view = image_from_cdr(data)
+    assert seen == [(data, Image)] and bytes(view.data) == bytes(msg.data)

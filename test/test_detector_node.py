@@ -17,6 +17,7 @@ from pedmtl_ros.ros.detector_node import (engine_stage_summary, ENGINE_STAGES,
                                           timing_summary, WorkerOnly)
 import pytest
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
+from rclpy.serialization import serialize_message
 from ros_harness import Harness, NODE, start_node, stop
 from sensor_msgs.msg import Image
 import torch
@@ -101,7 +102,8 @@ def _broken():
     truncated = Image(header=good.header, height=good.height, width=good.width,
                       encoding='bgr8', step=good.step, data=bytes(good.data)[:100])
     empty = Image(header=good.header, height=0, width=0, encoding='bgr8', step=0, data=b'')
-    return [wrong_encoding, bad_step, truncated, empty]
+    cut = serialize_message(good)[:60]  # published as bytes: the CDR ends inside the pixels
+    return [wrong_encoding, bad_step, truncated, empty, cut]
 
 
 def test_detector_node_stamps_fields_unknown_then_known(run):
@@ -145,8 +147,8 @@ def test_detector_node_survives_bad_input(run):
     process, harness, log = run()
     stamps = [200.0 + i / FPS for i in range(8)]
     problems = ('unsupported encoding', 'step 200 is less than', 'data has 100 bytes',
-                'zero-size image')
-    _send(harness, stamps, bad=dict(zip([1, 2, 3, 4], zip(_broken(), problems))), log=log)
+                'zero-size image', 'truncated or malformed Image CDR')
+    _send(harness, stamps, bad=dict(zip([1, 2, 3, 4, 5], zip(_broken(), problems))), log=log)
     assert process.poll() is None
     assert [stamp_to_seconds(c.header.stamp) for c in harness.clouds] == stamps
     assert log.read_text().count('bad image skipped') == len(problems)

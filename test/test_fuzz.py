@@ -9,9 +9,12 @@ from pedmtl_ros.data import pie
 from pedmtl_ros.data.bags import read_bag, write_frames_bag
 from pedmtl_ros.data.cvat import read_cvat
 from pedmtl_ros.errors import InputError, MessageError
-from pedmtl_ros.ros.conversions import compressed_to_rgb, ENCODINGS, image_to_rgb
+from pedmtl_ros.ros.conversions import (cdr_stamp, compressed_from_cdr, compressed_to_rgb,
+                                        ENCODINGS, image_from_cdr, image_to_rgb)
 import pytest
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import Header
 
 # 150 cases per target in `make test`; PEDMTL_FUZZ_EXAMPLES=N runs a longer campaign
 FUZZ = settings(max_examples=int(os.environ.get('PEDMTL_FUZZ_EXAMPLES', '150')), deadline=None,
@@ -57,6 +60,33 @@ def test_fuzz_compressed_damaged_jpeg(cut, flips):
         rgb = compressed_to_rgb(CompressedImage(format='jpeg', data=bytes(data)), max_side=64)
     except MessageError as exc:
         assert '\n' not in str(exc)
+        return
+    assert rgb.ndim == 3 and rgb.shape[2] == 3
+
+
+_IMAGE_CDR = serialize_message(Image(header=Header(frame_id='cam'), height=4, width=3,
+                                     encoding='rgb8', step=9, data=bytes(range(36))))
+_JPEG_CDR = serialize_message(CompressedImage(header=Header(frame_id='cam'), format='jpeg',
+                                              data=_JPEG))
+
+
+@FUZZ
+@given(which=st.integers(0, 1), cut=st.integers(0, len(_JPEG_CDR)),
+       flips=st.lists(st.tuples(st.integers(0, len(_JPEG_CDR) - 1), st.integers(1, 255)),
+                      max_size=8))
+def test_fuzz_from_cdr_damaged_bytes(which, cut, flips):
+    # what a raw subscription could take from a faulty publisher: the node reads, then converts
+    read, convert, data = ((image_from_cdr, image_to_rgb, _IMAGE_CDR) if which == 0 else
+                           (compressed_from_cdr, compressed_to_rgb, _JPEG_CDR))
+    data = bytearray(data[:cut])
+    for i, mask in flips:
+        if i < len(data):
+            data[i] ^= mask
+    assert (cdr_stamp(bytes(data)) is None) == (len(data) < 12)
+    try:
+        rgb = convert(read(bytes(data)), max_side=64)
+    except MessageError as exc:
+        assert str(exc) and '\n' not in str(exc)
         return
     assert rgb.ndim == 3 and rgb.shape[2] == 3
 

@@ -5,6 +5,7 @@ Pure conversions between ROS messages and numpy arrays (no cv_bridge).
 pedestrian, with the fields of :data:`pedmtl_ros.schema.INTENT_DTYPE`.
 """
 
+import collections
 import functools
 import struct
 
@@ -14,8 +15,8 @@ import numpy as np
 from pedmtl_ros import schema
 from pedmtl_ros.errors import MessageError
 from pedmtl_ros.schema import INTENT_DTYPE
-from rclpy.serialization import serialize_message
-from sensor_msgs.msg import Image, PointCloud2, PointField
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import CompressedImage, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
 # encoding -> (channels, conversion to RGB or None)
@@ -39,6 +40,136 @@ REDUCED = ((8, cv2.IMREAD_REDUCED_GRAYSCALE_8, cv2.IMREAD_REDUCED_COLOR_8),
 
 INTENT_FIELDS = tuple(PointField(name=name, offset=offset, datatype=datatype, count=count)
                       for name, offset, datatype, count in schema.INTENT_FIELDS)
+
+
+# the encapsulation id of little-endian plain CDR, what Fast DDS writes on little-endian hosts;
+# the payload after the 4-byte encapsulation header aligns each primitive to its size
+CDR_LE = b'\x00\x01'
+
+ImageView = collections.namedtuple(
+    'ImageView', 'header height width encoding is_bigendian step data')
+ImageView.__doc__ = """A ``sensor_msgs/Image`` read from its CDR (``data`` a view of the bytes)."""
+
+CompressedView = collections.namedtuple('CompressedView', 'header format data')
+CompressedView.__doc__ = """A ``sensor_msgs/CompressedImage`` read from its CDR, the same way."""
+
+
+class _Cdr:
+    """Read little-endian CDR primitives in order, bounds-checked, from a payload view."""
+
+    def __init__(self, payload, kind):
+        self.payload, self.kind, self.at = payload, kind, 0
+
+    def _fail(self, what):
+        return MessageError(f'truncated or malformed {self.kind} CDR ({len(self.payload) + 4} '
+                            f'bytes): {what} at byte {self.at + 4}')
+
+    def u32(self, what):
+        self.at = (self.at + 3) & ~3
+        if self.at + 4 > len(self.payload):
+            raise self._fail(what)
+        (value,) = struct.unpack_from('<I', self.payload, self.at)
+        self.at += 4
+        return value
+
+    def u8(self, what):
+        if self.at + 1 > len(self.payload):
+            raise self._fail(what)
+        self.at += 1
+        return self.payload[self.at - 1]
+
+    def octets(self, what):
+        length = self.u32(f'{what} length')
+        if self.at + length > len(self.payload):
+            raise self._fail(f'{what} of {length} bytes')
+        self.at += length
+        return self.payload[self.at - length:self.at]
+
+    def string(self, what):
+        raw = self.octets(what)
+        if len(raw) == 0 or raw[-1] != 0:
+            raise self._fail(f'{what} without its terminating NUL')
+        try:
+            return bytes(raw[:-1]).decode('utf-8')
+        except UnicodeDecodeError as exc:
+            raise self._fail(f'{what} not UTF-8 ({exc.reason})') from None
+
+    def header(self):
+        sec, nanosec = self.u32('stamp.sec'), self.u32('stamp.nanosec')
+        sec -= (sec & 0x80000000) << 1  # int32
+        return Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=self.string('frame_id'))
+
+
+def _from_cdr(data, kind, read):
+    if len(data) < 4:
+        raise MessageError(f'{kind.__name__} CDR of {len(data)} bytes has no encapsulation '
+                           'header')
+    if bytes(data[:2]) != CDR_LE:
+        # big-endian or another encoding: the middleware's own deserialiser reads it
+        try:
+            msg = deserialize_message(bytes(data), kind)
+        except RuntimeError as exc:
+            raise MessageError(f'{kind.__name__} CDR not readable: {exc}'.split('\n')[0]) \
+                from None
+        return read(None, msg)
+    return read(_Cdr(memoryview(data)[4:], kind.__name__), None)
+
+
+def _image(cdr, msg):
+    if msg is not None:
+        return ImageView(msg.header, msg.height, msg.width, msg.encoding, msg.is_bigendian,
+                         msg.step, msg.data)
+    return ImageView(cdr.header(), cdr.u32('height'), cdr.u32('width'),
+                     cdr.string('encoding'), cdr.u8('is_bigendian'), cdr.u32('step'),
+                     cdr.octets('data'))
+
+
+def _compressed(cdr, msg):
+    if msg is not None:
+        return CompressedView(msg.header, msg.format, msg.data)
+    return CompressedView(cdr.header(), cdr.string('format'), cdr.octets('data'))
+
+
+def image_from_cdr(data):
+    """
+    Read a serialised ``sensor_msgs/Image`` without rclpy's conversion to Python.
+
+    A subscription taking raw bytes hands them over in one copy; a message is deserialised
+    into C, then copied into Python. Little-endian CDR is read in place, any other
+    encapsulation by the middleware's deserialiser. Bytes that do not parse become a
+    :class:`MessageError` here, where the middleware would drop them with a line on stderr.
+
+    :param data: the serialised message (``bytes``, as ``take_message`` gives them raw)
+    :returns: an :class:`ImageView`: the fields :func:`image_to_rgb` reads, ``header`` a
+        ``std_msgs/Header`` and ``data`` a ``memoryview`` of ``data``
+    :raises MessageError: for bytes that are not a whole ``sensor_msgs/Image``
+    """
+    return _from_cdr(data, Image, _image)
+
+
+def compressed_from_cdr(data):
+    """
+    Read a serialised ``sensor_msgs/CompressedImage`` without rclpy's conversion to Python.
+
+    :param data: the serialised message
+    :returns: a :class:`CompressedView` (``header``, ``format``, and ``data`` a ``memoryview``)
+    :raises MessageError: for bytes that are not a whole ``sensor_msgs/CompressedImage``
+    """
+    return _from_cdr(data, CompressedImage, _compressed)
+
+
+def cdr_stamp(data):
+    """
+    Read the stamp of a serialised message that starts with a ``std_msgs/Header``.
+
+    :param data: the serialised message
+    :returns: the stamp in seconds, or ``None`` when ``data`` is too short to hold it
+    """
+    if len(data) < 12:
+        return None
+    # the encapsulation's low bit is its byte order; the header comes first in every encoding
+    sec, nanosec = struct.unpack_from('<iI' if data[1] & 1 else '>iI', data, 4)
+    return sec + nanosec * 1e-9
 
 
 def stamp_to_seconds(stamp):

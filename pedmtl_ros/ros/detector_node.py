@@ -288,9 +288,12 @@ class DetectorNode(Node):
         # executor round trip and no hand-off between threads. Its QoS events share the
         # subscription's middleware listener, so they go in the worker's wait set too: an
         # entity waited on by two wait sets at once misses its wake-ups under Fast DDS.
+        # It takes them serialised and reads the pixels in place (conversions.image_from_cdr).
         self.image_sub = self.create_subscription(kind, topic, _taken_by_worker, input_qos,
-                                                  event_callbacks=events,
+                                                  event_callbacks=events, raw=True,
                                                   callback_group=WorkerOnly())
+        self.from_cdr = (conversions.compressed_from_cdr if kind is CompressedImage
+                         else conversions.image_from_cdr)
         self.input_topic = topic
         if p['camera_info_topic']:
             self.create_subscription(CameraInfo, p['camera_info_topic'], self.on_camera_info,
@@ -430,9 +433,9 @@ class DetectorNode(Node):
 
         :param wait_set: the worker's ``_rclpy.WaitSet`` (the image subscription and its QoS
             events, whose callbacks it runs)
-        :returns: ``(msg, received, received_perf)``: the message, the ROS time in seconds
-            at which it was taken, and ``time.perf_counter()`` then; ``None`` when none came
-            within :data:`INPUT_WAIT_NS` or the rate skips them all
+        :returns: ``(data, received, received_perf)``: the serialised message, the ROS time
+            in seconds at which it was taken, and ``time.perf_counter()`` then; ``None`` when
+            none came within :data:`INPUT_WAIT_NS` or the rate skips them all
         """
         # rclpy's own rclpy.wait_for_message waits and takes this way (_rclpy.WaitSet and the
         # subscription handle's take_message); the events are rclpy's EventHandler waitables
@@ -456,23 +459,27 @@ class DetectorNode(Node):
                 event = handler.take_data() if handler.is_ready(wait_set) else None
                 if event is not None:
                     handler.callback(event)
-            item = self.input.pick(iter(take, None), lambda item: self.sampler.due(
-                conversions.stamp_to_seconds(item[0].header.stamp)))
+            item = self.input.pick(iter(take, None), self._due)
         if self.input.taken != before:
             self.stats['last_input'] = time.monotonic()
         return item
 
-    def process_frame(self, msg, received, received_perf):
-        """
-        Process one frame: sample, convert, infer, publish.
+    def _due(self, item):
+        stamp = conversions.cdr_stamp(item[0])
+        return stamp is None or self.sampler.due(stamp)  # unreadable: process_frame says why
 
-        :param msg: the image message
+    def process_frame(self, data, received, received_perf):
+        """
+        Process one frame: read, sample, convert, infer, publish.
+
+        :param data: the serialised image message, as the subscription takes it raw
         :param received: ROS time in seconds at which the worker took it from the subscription
         :param received_perf: ``time.perf_counter()`` then
         """
         taken = time.perf_counter()
         try:
-            if isinstance(msg, CompressedImage):
+            msg = self.from_cdr(data)
+            if self.from_cdr is conversions.compressed_from_cdr:
                 # a large JPEG decoded at a fraction of its size that still covers the input
                 needed = self.engine.detector.input_size if self.params['reduced_decode'] \
                     else None
@@ -485,7 +492,7 @@ class DetectorNode(Node):
             self.stats['bad'] += 1
             self.warn('input', f'bad image skipped: {exc}')
             return
-        if isinstance(msg, Image):
+        if self.from_cdr is conversions.image_from_cdr:
             self.report_large_image('input', len(msg.data), self.input_topic)
         stamp = conversions.stamp_to_seconds(msg.header.stamp)
         decision, reason = self.sampler.decide(stamp, size)
