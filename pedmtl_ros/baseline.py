@@ -77,9 +77,9 @@ def _batch(rows, feats):
     return f, boxes, labels
 
 
-def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=15, batch=16,
+def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60, batch=16,
                  lr=1e-3, seed=0, cache_dir=None, vgg_weights=None, progress=True, log=print,
-                 test_root=None):
+                 test_root=None, patience=10):
     """
     Train the sequential baseline on train/val, evaluate on test.
 
@@ -88,7 +88,7 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=15
     :param fps: the frame rate of the windows
     :param seq_len: ``T``
     :param width_divisor: VGG16 width divisor (4: the reduced-width ``VGG16/4``)
-    :param epochs: training epochs
+    :param epochs: the most training epochs
     :param batch: windows per step
     :param lr: learning rate
     :param seed: the seed of the frozen VGG, initialisation and shuffling
@@ -97,10 +97,15 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=15
     :param progress: draw progress bars
     :param log: where progress lines go
     :param test_root: evaluate on this dataset's test split instead of ``root``'s
+    :param patience: stop after this many epochs without a lower validation loss (``None``:
+        never)
     :returns: a JSON-ready dict of the evaluation rows, as :func:`pedmtl_ros.evaluate.evaluate`
+    :raises ValueError: for a patience under 1
     """
     from safetensors.torch import load_file, save_file
     from pedmtl_ros.train import default_cache_dir
+    if patience is not None and patience < 1:
+        raise ValueError(f'patience must be at least 1 (or None), got {patience}')
     torch.manual_seed(seed)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -128,7 +133,7 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=15
     val_rows = _windows(tracks['val'], feats, seq_len)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=5e-4)
-    best, best_state = float('inf'), None
+    best, best_state, stale = float('inf'), None, 0
     for epoch in range(epochs):
         model.train()
         model.vgg.eval()
@@ -148,10 +153,14 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=15
                 _batch(val_rows[i:i + batch], feats)[2]).item() * len(val_rows[i:i + batch])
                 for i in range(0, len(val_rows), batch)]
         val_loss = sum(val) / max(len(val_rows), 1)
+        stale += 1
         if val_loss < best:
-            best = val_loss
+            best, stale = val_loss, 0
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         log(f'baseline epoch {epoch + 1}: train {np.mean(losses):.4f}, val {val_loss:.4f}')
+        if patience is not None and stale >= patience:
+            log(f'baseline early stop: no lower validation loss in {patience} epochs')
+            break
     model.load_state_dict(best_state)
     save_file({k: v.contiguous() for k, v in model.state_dict().items()},
               str(out_dir / 'baseline.safetensors'),

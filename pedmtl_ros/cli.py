@@ -426,7 +426,8 @@ def cmd_baseline(args):
     from pedmtl_ros.baseline import run_baseline
     from pedmtl_ros.evaluate import format_result
     result = run_baseline(args.root, args.out, args.fps, width_divisor=args.vgg_divisor,
-                          epochs=args.epochs, seed=args.seed, cache_dir=args.cache,
+                          epochs=args.epochs, patience=args.patience or None, seed=args.seed,
+                          cache_dir=args.cache,
                           vgg_weights=args.vgg_weights, test_root=args.test_root)
     result.update({'checkpoint': str(Path(args.out) / 'baseline.safetensors'), 'split': 'test',
                    'tap_layer': '-', 'map50': {}})
@@ -643,7 +644,10 @@ def build_parser():
                           help='VGG16 width divisor (4: the reduced-width VGG16/4)')
     baseline.add_argument('--vgg-weights', help='safetensors VGG16 trunk weights (default: '
                                                 'random, as no ImageNet weights ship)')
-    baseline.add_argument('--epochs', type=int, default=15)
+    baseline.add_argument('--epochs', type=int, default=60, help='the most epochs (60)')
+    baseline.add_argument('--patience', type=int, default=10,
+                          help='stop after this many epochs without a lower validation loss '
+                               '(10; 0: never)')
     baseline.add_argument('--test-root', help='evaluate on the test split of this dataset')
     baseline.add_argument('--seed', type=int, default=0)
     baseline.add_argument('--cache', help='frame cache directory')

@@ -1,8 +1,8 @@
 """The sequential baseline: crops, shapes, and the streaming cache against offline."""
 
 import numpy as np
-from pedmtl_ros.model.sequential import (crop_pedestrian, SequentialIntent, SequentialStream,
-                                         vgg16_features)
+from pedmtl_ros.model.sequential import (box_motion, crop_pedestrian, MOTION_SCALE,
+                                         SequentialIntent, SequentialStream, vgg16_features)
 import torch
 
 
@@ -61,3 +61,12 @@ def test_sequential_stream_fill_makes_windows_ready():
     stream.fill([4], feature, [0.1, 0.1, 0.2, 0.3])
     out = stream.process(np.zeros((50, 50, 3), np.uint8), np.array([[5.0, 5, 10, 15]]), [4])
     assert 0.0 <= out[0] <= 1.0
+
+
+def test_box_motion_gives_each_box_its_change_since_the_frame_before():
+    boxes = torch.tensor([[[0.1, 0.2, 0.3, 0.4], [0.1, 0.25, 0.3, 0.5], [0.2, 0.25, 0.3, 0.5]]])
+    out = box_motion(boxes)
+    assert out.shape == (1, 3, 8)
+    torch.testing.assert_close(out[..., :4], boxes)
+    torch.testing.assert_close(out[0, :, 4:], MOTION_SCALE * torch.tensor(
+        [[0.0, 0, 0, 0], [0, 0.05, 0, 0.1], [0.1, 0, 0, 0]]))

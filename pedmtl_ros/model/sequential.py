@@ -3,8 +3,9 @@ The sequential baseline (the paper's comparison, as PIEPredict builds it).
 
 Per pedestrian and frame: the box enlarged 2x and squarified is cropped and resized to 224,
 VGG16's conv trunk turns it into a 512x7x7 map; a ConvLSTM (64 filters, 2x2 kernel, valid
-padding) runs over the last 15 maps and an LSTM over the last 15 boxes; their states give
-p(cross). The cost grows with the number of pedestrians, which is the paper's point.
+padding) runs over the last 15 maps and an LSTM over the last 15 boxes and their changes from
+frame to frame; their states give p(cross). The cost grows with the number of pedestrians,
+which is the paper's point.
 
 ImageNet weights cannot be downloaded here: VGG16 starts from random initialisation unless a
 user loads weights into :attr:`SequentialIntent.vgg`. ``width_divisor`` > 1 gives the
@@ -20,6 +21,23 @@ from torch import nn
 
 VGG16 = (64, 64, 'M', 128, 128, 'M', 256, 256, 256, 'M', 512, 512, 512, 'M', 512, 512, 512, 'M')
 CROP = 224
+# a normalised box's edges move by 3e-4 of the image a frame at 10 fps (median; 3e-3 at the
+# 90th percentile, mini-PIE's training windows): the change is scaled up before the LSTM sees
+# it beside the box (RESULTS.md, "The sequential baseline, trained to convergence")
+MOTION_SCALE = 10.0
+
+
+def box_motion(boxes):
+    """
+    Give the box LSTM its input: each box beside its change since the frame before.
+
+    :param boxes: ``[N, T, 4]`` boxes normalised by the image size
+    :returns: ``[N, T, 8]``: the boxes, then ``MOTION_SCALE`` times their change (zero at the
+        first frame)
+    """
+    change = torch.zeros_like(boxes)
+    change[:, 1:] = boxes[:, 1:] - boxes[:, :-1]
+    return torch.cat([boxes, change * MOTION_SCALE], dim=2)
 
 
 def vgg16_features(width_divisor=1):
@@ -119,7 +137,7 @@ class SequentialIntent(nn.Module):
         channels = 512 // width_divisor
         self.convlstm = ValidConvLSTM(channels, 64, 2)
         self.image_fc = nn.Linear(64 * 6 * 6, fc)
-        self.box_lstm = nn.LSTM(4, box_hidden, batch_first=True)
+        self.box_lstm = nn.LSTM(8, box_hidden, batch_first=True)  # box_motion's
         self.head = nn.Linear(fc + box_hidden, 1)
         self.name = 'VGG16' if width_divisor == 1 else f'VGG16/{width_divisor}'
 
@@ -141,7 +159,7 @@ class SequentialIntent(nn.Module):
         :returns: ``[N]`` crossing probabilities
         """
         image = torch.relu(self.image_fc(self.convlstm(features).flatten(1)))
-        _, (h, _) = self.box_lstm(boxes)
+        _, (h, _) = self.box_lstm(box_motion(boxes))
         return torch.sigmoid(self.head(torch.cat([image, h[-1]], dim=1))).squeeze(1)
 
     def forward(self, crops, boxes):
