@@ -153,10 +153,11 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
                 _batch(val_rows[i:i + batch], feats)[2]).item() * len(val_rows[i:i + batch])
                 for i in range(0, len(val_rows), batch)]
         val_loss = sum(val) / max(len(val_rows), 1)
-        stale += 1
-        if val_loss < best:
-            best, stale = val_loss, 0
+        improved = val_loss < best
+        if improved:
+            best = val_loss
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        stale = 0 if improved else stale + 1  # as train's early stop counts
         log(f'baseline epoch {epoch + 1}: train {np.mean(losses):.4f}, val {val_loss:.4f}')
         if patience is not None and stale >= patience:
             log(f'baseline early stop: no lower validation loss in {patience} epochs')

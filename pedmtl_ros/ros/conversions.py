@@ -100,7 +100,7 @@ class _Cdr:
         return Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=self.string('frame_id'))
 
 
-def _from_cdr(data, kind, read):
+def _from_cdr(data, kind, view, read):
     if len(data) < 4:
         raise MessageError(f'{kind.__name__} CDR of {len(data)} bytes has no encapsulation '
                            'header')
@@ -111,23 +111,18 @@ def _from_cdr(data, kind, read):
         except RuntimeError as exc:
             raise MessageError(f'{kind.__name__} CDR not readable: {exc}'.split('\n')[0]) \
                 from None
-        return read(None, msg)
-    return read(_Cdr(memoryview(data)[4:], kind.__name__), None)
+        return view._make(getattr(msg, field) for field in view._fields)
+    return view._make(read(_Cdr(memoryview(data)[4:], kind.__name__)))
 
 
-def _image(cdr, msg):
-    if msg is not None:
-        return ImageView(msg.header, msg.height, msg.width, msg.encoding, msg.is_bigendian,
-                         msg.step, msg.data)
-    return ImageView(cdr.header(), cdr.u32('height'), cdr.u32('width'),
-                     cdr.string('encoding'), cdr.u8('is_bigendian'), cdr.u32('step'),
-                     cdr.octets('data'))
+def _image(cdr):
+    # in the message's field order, each read in turn
+    return (cdr.header(), cdr.u32('height'), cdr.u32('width'), cdr.string('encoding'),
+            cdr.u8('is_bigendian'), cdr.u32('step'), cdr.octets('data'))
 
 
-def _compressed(cdr, msg):
-    if msg is not None:
-        return CompressedView(msg.header, msg.format, msg.data)
-    return CompressedView(cdr.header(), cdr.string('format'), cdr.octets('data'))
+def _compressed(cdr):
+    return cdr.header(), cdr.string('format'), cdr.octets('data')
 
 
 def image_from_cdr(data):
@@ -144,7 +139,7 @@ def image_from_cdr(data):
         ``std_msgs/Header`` and ``data`` a ``memoryview`` of ``data``
     :raises MessageError: for bytes that are not a whole ``sensor_msgs/Image``
     """
-    return _from_cdr(data, Image, _image)
+    return _from_cdr(data, Image, ImageView, _image)
 
 
 def compressed_from_cdr(data):
@@ -155,7 +150,7 @@ def compressed_from_cdr(data):
     :returns: a :class:`CompressedView` (``header``, ``format``, and ``data`` a ``memoryview``)
     :raises MessageError: for bytes that are not a whole ``sensor_msgs/CompressedImage``
     """
-    return _from_cdr(data, CompressedImage, _compressed)
+    return _from_cdr(data, CompressedImage, CompressedView, _compressed)
 
 
 def cdr_stamp(data):

@@ -479,7 +479,7 @@ class DetectorNode(Node):
         taken = time.perf_counter()
         try:
             msg = self.from_cdr(data)
-            if self.from_cdr is conversions.compressed_from_cdr:
+            if isinstance(msg, conversions.CompressedView):
                 # a large JPEG decoded at a fraction of its size that still covers the input
                 needed = self.engine.detector.input_size if self.params['reduced_decode'] \
                     else None
@@ -492,7 +492,7 @@ class DetectorNode(Node):
             self.stats['bad'] += 1
             self.warn('input', f'bad image skipped: {exc}')
             return
-        if self.from_cdr is conversions.image_from_cdr:
+        if isinstance(msg, conversions.ImageView):
             self.report_large_image('input', len(msg.data), self.input_topic)
         stamp = conversions.stamp_to_seconds(msg.header.stamp)
         decision, reason = self.sampler.decide(stamp, size)
