@@ -32,8 +32,8 @@ import numpy as np
 from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
 from pedmtl_ros.config import ANCHOR_ASSIGNMENTS, preset
 from pedmtl_ros.data import pie
-from pedmtl_ros.data.frames import (detection_samples, frame_step, FrameCache, split_videos,
-                                    video_targets, window_frames, window_samples)
+from pedmtl_ros.data.frames import (detection_samples, frame_before, frame_step, FrameCache,
+                                    split_videos, video_targets, window_frames, window_samples)
 from pedmtl_ros.engine import prepare_detector
 from pedmtl_ros.errors import InputError
 from pedmtl_ros.model import onednn
@@ -77,6 +77,8 @@ class TrainConfig:
         as ``lstm_hidden``; 0: ``lstm_kernel``)
     :param lstm_deep_input_kernel: the kernel of a fresh head's deeper input convolutions
         (``None``: as ``lstm_hidden``; 0: ``lstm_kernel``)
+    :param lstm_motion: whether a fresh head's first layer takes each tapped map's change
+        from the frame before beside it (``None``: as ``lstm_hidden``)
     :param keep_head: a fresh head, made because a head setting differs from the init
         checkpoint's, starts from that checkpoint's head where the shapes allow
         (:func:`~pedmtl_ros.model.convlstm.transfer_head`) instead of at random
@@ -125,6 +127,7 @@ class TrainConfig:
     lstm_kernel: int = None
     lstm_input_kernel: int = None
     lstm_deep_input_kernel: int = None
+    lstm_motion: bool = None
     keep_head: bool = False
     fresh_head: bool = False
     intent_pool: int = None
@@ -228,7 +231,23 @@ def _image(cache, video, frame, flip, gain):
     return (x.permute(2, 0, 1).float() * (gain / 255.0)).clamp_(0, 1)
 
 
-def tap_keys(samples, step, seq, flip_windows):
+def clip_frames(last, step, seq, motion):
+    """
+    List the video frames a window's network input reads, oldest first.
+
+    :param last: the window's last video frame
+    :param step: source frames between a window's frames
+    :param seq: frames per window
+    :param motion: the head takes each frame's change from the frame before
+        (:attr:`~pedmtl_ros.config.ModelConfig.lstm_motion`), so the frame before the first
+        comes first (:func:`~pedmtl_ros.data.frames.frame_before`)
+    :returns: ``seq`` frames, or ``seq + 1`` with ``motion``
+    """
+    frames = window_frames(last, step, seq)
+    return [frame_before(last, step, seq)] + frames if motion else frames
+
+
+def tap_keys(samples, step, seq, flip_windows, motion=False):
     """
     List the frames an ``auxiliary`` run taps once: every frame of every window.
 
@@ -237,13 +256,14 @@ def tap_keys(samples, step, seq, flip_windows):
     :param seq: frames per window
     :param flip_windows: the training windows may be mirrored, so their frames are tapped
         mirrored as well (validation windows never are)
+    :param motion: each window's frame before its first is tapped too (:func:`clip_frames`)
     :returns: sorted ``(split, video, frame, mirrored)`` keys, each once
     """
     keys = set()
     for split, windows in samples.items():
         flips = (False, True) if flip_windows and split == 'train' else (False,)
         keys.update((split, v, frame, flip) for v, f, *_ in windows
-                    for frame in window_frames(f, step, seq) for flip in flips)
+                    for frame in clip_frames(f, step, seq, motion) for flip in flips)
     return sorted(keys)
 
 
@@ -399,7 +419,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     start_epoch, rows, best = 0, [], math.inf
     head = {key: getattr(config, key)
             for key in ('tap_layer', 'lstm_hidden', 'lstm_kernel', 'lstm_input_kernel',
-                        'lstm_deep_input_kernel', 'intent_pool')
+                        'lstm_deep_input_kernel', 'lstm_motion', 'intent_pool')
             if getattr(config, key) is not None}
     if resume and head_from:
         raise ValueError('head_from starts a run; a resumed run has its head already')
@@ -493,12 +513,13 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
             'and slower than float32')
     anchors = model.detector.anchors
     free = model.config.anchor_assignment == 'free'
+    motion = model.config.lstm_motion  # windows then read the frame before their first too
     box_loss = RegionLossConfig(iou_scale=config.iou_weight, free_anchors=free)
 
     # --- tapped features of the frozen trunk, computed once (auxiliary) --------------------
     taps = {}
     if config.mode == 'auxiliary':
-        needed = tap_keys(samples, step, seq, config.flip_windows)
+        needed = tap_keys(samples, step, seq, config.flip_windows, motion)
         # the frozen trunk as the optimized engine runs it (batch norm folded, channels-last,
         # packed for oneDNN): 2.3 times as fast here, and within 1e-5 of the training
         # model's, far inside the float16 the taps are kept in (1e-3)
@@ -544,17 +565,21 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                         for k, t in _targets(vids[v], f, fl, visible_first=free).items()}
                        for (v, f, _, _), fl in zip(batch, mirror)]
             if config.mode == 'auxiliary':
+                # [N, T (+ 1 with motion: the frame before first), C_tap, H, W]
                 window = torch.stack([torch.stack([taps[(split, v, frame, fl)]
-                                                   for frame in window_frames(f, step, seq)])
+                                                   for frame in clip_frames(f, step, seq,
+                                                                            motion)])
                                       for (v, f, _, _), fl in zip(batch, mirror)])
                 window = window.to(device).float()
-                intent = module(window)
+                intent = module(window[:, -seq:], window[:, 0] if motion else None)
                 loss, _ = intention_loss(intent.float(), targets, anchors, free)
                 return loss, {'intent': loss.item()}
+            # [N, T (+ 1 with motion), 3, H_in, W_in]
             clips = torch.stack([torch.stack([_image(cache, vids[v], frame, fl, g)
-                                              for frame in window_frames(f, step, seq)])
+                                              for frame in clip_frames(f, step, seq, motion)])
                                  for (v, f, _, _), fl, g in zip(batch, mirror, gains)])
-            raw, intent = module(clips.to(device))
+            clips = clips.to(device)
+            raw, intent = module(clips[:, -seq:], clips[:, 0] if motion else None)
             visible = [{k: t.to(device) for k, t in _targets(vids[v], f, fl, True).items()}
                        for (v, f, _, _), fl in zip(batch, mirror)]
             det = region_loss(raw.float(), visible, anchors, box_loss)['total']

@@ -12,8 +12,8 @@ from pedmtl_ros.data.frames import VideoTargets
 from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.model.box_coding import encode_targets
 from pedmtl_ros.model.multitask import MultitaskNet
-from pedmtl_ros.train import (_targets, assignment_order, learning_rate, rank_share, tap_keys,
-                              train, TrainConfig, WeightAverage)
+from pedmtl_ros.train import (_targets, assignment_order, clip_frames, learning_rate, rank_share,
+                              tap_keys, train, TrainConfig, WeightAverage)
 import pytest
 import torch
 
@@ -198,6 +198,28 @@ def test_train_auxiliary_builds_requested_head(tiny_set, tmp_path):
         assert torch.equal(before[key], value), key
 
 
+@pytest.mark.parametrize('mode', ['auxiliary', 'multitask'])
+def test_train_lstm_motion_learns_and_is_recorded(tiny_set, tmp_path, mode):
+    overrides = {'mode': mode, 'lstm_motion': True, 'epochs': 3}
+    if mode == 'multitask':
+        overrides.update(batch_size=2, steps_per_epoch=4, val_samples=4)
+    _, last, logs = _run(tiny_set, tmp_path, mode, **overrides)
+    model = last['model']
+    assert model.config.lstm_motion and model.intent.motion
+    # the first layer takes the tapped map and its change: twice the tap's channels
+    assert model.intent.cells[0].input_conv.in_channels == 2 * model.detector.tap_channels
+    assert 'head: fresh' in logs
+    history = last['extra']['history']
+    assert history[-1]['train_loss'] < history[0]['train_loss']
+
+
+def test_clip_frames_put_the_frame_before_first_with_motion():
+    assert clip_frames(20, 2, 3, motion=False) == [16, 18, 20]
+    assert clip_frames(20, 2, 3, motion=True) == [14, 16, 18, 20]
+    # at the video's start there is none before: the first frame stands in (a zero change)
+    assert clip_frames(4, 2, 3, motion=True) == [0, 0, 2, 4]
+
+
 @pytest.mark.parametrize('kernels,cut', [
     ({'lstm_input_kernel': 1}, {'cells.0.input_conv.weight'}),
     ({'lstm_deep_input_kernel': 1}, {'cells.1.input_conv.weight', 'cells.2.input_conv.weight'}),
@@ -365,6 +387,10 @@ def test_tap_keys_mirror_only_training_windows():
     flipped = tap_keys(samples, step=2, seq=2, flip_windows=True)
     assert [k for k in flipped if not k[3]] == plain
     assert [k[:3] for k in flipped if k[3]] == [k[:3] for k in plain if k[0] == 'train']
+    # with motion each window's frame before its first too: 0 for the first, 1 for the
+    # second; the third starts the video, and has none
+    before = tap_keys(samples, step=2, seq=2, flip_windows=False, motion=True)
+    assert sorted(set(before) - set(plain)) == [('train', 0, 0, False), ('train', 0, 1, False)]
 
 
 def test_train_targets_drop_hidden_boxes_for_detection_only():

@@ -213,6 +213,23 @@ def window_frames(last, step, seq_len):
     return [last - (seq_len - 1 - k) * step for k in range(seq_len)]
 
 
+def frame_before(last, step, seq_len):
+    """
+    Give the sampled video frame before the first of the window that ends at a frame.
+
+    A head with motion input (:attr:`~pedmtl_ros.config.ModelConfig.lstm_motion`) takes each
+    window frame's change from the frame before, the first frame's from this one.
+
+    :param last: the window's last video frame
+    :param step: the frame step
+    :param seq_len: ``T``
+    :returns: ``last - T * step``, or the window's first frame where that is before the
+        video's start (its change is then zero)
+    """
+    first = last - (seq_len - 1) * step
+    return first - step if first >= step else first
+
+
 def window_samples(dataset, targets, split, step, seq_len, min_height=0.0, balance_seed=None,
                    stride=None):
     """

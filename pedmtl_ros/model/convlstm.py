@@ -8,6 +8,11 @@ reused while the frame stays in the window.
 With ``pool > 1`` the head runs on the tapped map average-pooled ``pool x pool`` and repeats
 each logit back over the ``pool x pool`` cells it covers, so a fine detection grid (stride 16)
 can keep the recurrence at the coarse cost (stride 32).
+
+With ``motion`` the first layer's input convolution takes each tapped map beside its change
+from the frame before, ``[x_t, x_t - x_{t-1}]`` (a departure from the paper, which gives the
+ConvLSTM the maps alone). The frame before a window's first is the stream's frame before it;
+where there is none (a video's or a stream's first frame) the change is zero.
 """
 
 from pedmtl_ros.model.onednn import can_pack, PackedConv2d
@@ -121,7 +126,8 @@ class ConvLSTMHead(nn.Module):
     """Three stacked ConvLSTM layers and a 1x1 conv to per-anchor intention logits."""
 
     def __init__(self, in_channels, hidden=(64, 64, 64), kernel=3, num_anchors=5,
-                 num_intents=2, pool=1, input_kernel=None, deep_input_kernel=None):
+                 num_intents=2, pool=1, input_kernel=None, deep_input_kernel=None,
+                 motion=False):
         """
         Create the layers.
 
@@ -135,6 +141,8 @@ class ConvLSTMHead(nn.Module):
             projection of each frame the engine keeps (``None``: ``kernel``)
         :param deep_input_kernel: odd kernel size of the deeper layers' input convolutions,
             which a frame's own step runs after its trunk (``None``: ``kernel``)
+        :param motion: the first layer takes each map's change from the frame before beside
+            it, twice the input channels
         :raises ValueError: for an empty ``hidden``, a ``pool`` below 1 or an even kernel
         """
         super().__init__()
@@ -143,7 +151,8 @@ class ConvLSTMHead(nn.Module):
         if pool < 1:
             raise ValueError(f'ConvLSTMHead pool must be >= 1, got {pool}')
         self.pool = int(pool)
-        channels = (in_channels,) + tuple(hidden)
+        self.motion = bool(motion)
+        channels = (in_channels * (2 if self.motion else 1),) + tuple(hidden)
         self.cells = nn.ModuleList(
             ConvLSTMCell(channels[i], channels[i + 1], kernel,
                          input_kernel if i == 0 else deep_input_kernel)
@@ -152,15 +161,22 @@ class ConvLSTMHead(nn.Module):
         self.num_intents = num_intents
         self.out = nn.Conv2d(hidden[-1], num_anchors * num_intents, 1)
 
-    def input_gates(self, features):
+    def input_gates(self, features, previous=None):
         """
         Project tapped maps through the first layer's input convolution.
 
         :param features: ``[N, C_tap, H, W]``, ``H`` and ``W`` divisible by ``pool``
+        :param previous: with ``motion``, the maps of each one's frame before, ``[N, C_tap, H,
+            W]`` (``None``: none, a zero change); a head without ``motion`` ignores it
         :returns: ``[N, 4 * hidden[0], H / pool, W / pool]``
         """
         if self.pool > 1:
             features = functional.avg_pool2d(features, self.pool)
+            if self.motion and previous is not None:
+                previous = functional.avg_pool2d(previous, self.pool)
+        if self.motion:
+            change = torch.zeros_like(features) if previous is None else features - previous
+            features = torch.cat([features, change], 1)  # [N, 2 * C_tap, H / pool, W / pool]
         return self.cells[0].input_conv(features)
 
     def forward_gates(self, gates):
@@ -272,16 +288,23 @@ class ConvLSTMHead(nn.Module):
         n, _, h, w = logits.shape
         return logits.view(n, self.num_anchors, self.num_intents, h, w)
 
-    def forward(self, sequence):
+    def forward(self, sequence, previous=None):
         """
         Run the head on a window of tapped maps.
 
         :param sequence: ``[N, T, C_tap, H, W]``, oldest frame first, ``H`` and ``W``
             divisible by ``pool``
+        :param previous: with ``motion``, the maps of the frame before each window's first,
+            ``[N, C_tap, H, W]`` (``None``: none, the first frame's change is zero); a head
+            without ``motion`` ignores it
         :returns: intention logits ``[N, A, N_I, H, W]`` for the last frame
         """
         n, t = sequence.shape[:2]
-        gates = self.input_gates(sequence.flatten(0, 1))  # [N*T, 4*hid, H/pool, W/pool]
+        before = None
+        if self.motion:
+            first = sequence[:, :1] if previous is None else previous.unsqueeze(1)
+            before = torch.cat([first, sequence[:, :-1]], 1).flatten(0, 1)  # [N*T, C, H, W]
+        gates = self.input_gates(sequence.flatten(0, 1), before)  # [N*T, 4*hid, H/p, W/p]
         return self.forward_gates(gates.view(n, t, *gates.shape[1:]))
 
 

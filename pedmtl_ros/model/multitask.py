@@ -41,7 +41,8 @@ class MultitaskNet(nn.Module):
                                    config.lstm_kernel, self.detector.num_anchors,
                                    config.num_intents, config.intent_pool,
                                    config.lstm_input_kernel or None,
-                                   config.lstm_deep_input_kernel or None)
+                                   config.lstm_deep_input_kernel or None,
+                                   config.lstm_motion)
 
     def freeze_detector(self):
         """Freeze the primary network for auxiliary training (batch-norm statistics too)."""
@@ -49,19 +50,25 @@ class MultitaskNet(nn.Module):
         for parameter in self.detector.parameters():
             parameter.requires_grad_(False)
 
-    def forward(self, clips):
+    def forward(self, clips, previous=None):
         """
         Run both networks on clips; detection on each clip's last frame.
 
         :param clips: ``[N, T, 3, H_in, W_in]`` RGB in [0, 1], oldest frame first
+        :param previous: with ``config.lstm_motion``, the frame before each clip's first,
+            ``[N, 3, H_in, W_in]`` (``None``: none, a zero change); ignored otherwise
         :returns: ``(raw, intent)``: region output ``[N, A * (5 + C), H, W]`` of the last
             frame and intention logits ``[N, A, N_I, H, W]``
         """
         n, t = clips.shape[:2]
-        taps, cache = self.detector.trunk(clips.flatten(0, 1))
-        last = {k: v.view(n, t, *v.shape[1:])[:, -1] for k, v in cache.items()}
+        frames = clips.flatten(0, 1)  # [N*T, 3, H_in, W_in]
+        if self.intent.motion and previous is not None:
+            frames = torch.cat([frames, previous])  # one trunk pass: [N*T + N, ...]
+        taps, cache = self.detector.trunk(frames)
+        last = {k: v[:n * t].view(n, t, *v.shape[1:])[:, -1] for k, v in cache.items()}
         raw = self.detector.rest(last)
-        intent = self.intent(taps.view(n, t, *taps.shape[1:]))
+        before = taps[n * t:] if len(taps) > n * t else None  # [N, C_tap, H, W] or none
+        intent = self.intent(taps[:n * t].view(n, t, *taps.shape[1:]), before)
         return raw, intent
 
 
