@@ -617,6 +617,10 @@ class StreamingEngine:
                                              initializer=torch.set_num_threads,
                                              initargs=(self.head_threads,)) \
             if lookahead else None
+        # a head with motion input takes each tap's change from the frame before: the tap
+        # of the frame before the newest (optimized), or of the one before the window's
+        # first (the reference path); None where the stream has none since the last reset
+        self._before = None
         self._ahead = None  # the future of those steps (their span), for the next frame
         self._ahead_started = None  # when they were submitted, in perf_counter seconds
         self._ahead_span = None  # the (start, end) of the steps the current frame used
@@ -649,6 +653,7 @@ class StreamingEngine:
     def reset(self):
         """Empty the ring buffer: intention is unknown until it refills."""
         self._drop_ahead()  # first: the steps ahead read the ring
+        self._before = None
         self.ring.reset()  # optimized, the gates ring: the engine keeps one ring either way
         if self.rolling is not None:
             self.rolling.reset()
@@ -690,12 +695,16 @@ class StreamingEngine:
         return result
 
     def _intent_head(self, window):
-        return self.model.intent(window.unsqueeze(0))
+        before = None if self._before is None else self._before[None]  # [1, C, H, W]
+        return self.model.intent(window.unsqueeze(0), before)
 
     def _intent_from_gates(self, tap):
         # the new frame's input projection, once; the window's older ones are in the ring
         head = self.model.intent
-        gates = head.input_gates(tap.float())[0]  # a bf16 detector's tap: the head is float32
+        tap = tap.float()  # a bf16 detector's tap: the head is float32
+        gates = head.input_gates(tap, self._before)[0]  # [4 * hidden, H', W']
+        if head.motion:
+            self._before = tap  # the next frame's change is from this one
         ahead, self._ahead = self._ahead, None
         if ahead is not None and not ahead.done():
             # the trunk ran beside the steps ahead: the ring takes this frame only after
@@ -793,7 +802,8 @@ class StreamingEngine:
         tap = torch.zeros((1, self.detector.tap_channels) + tuple(self.detector.grid),
                           device=self.device).contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
-            x_gates = head.input_gates(tap)  # [1, 4 * hidden, H', W']
+            # [1, 4 * hidden, H', W'], a change from a frame before as a stream's frames have
+            x_gates = head.input_gates(tap, tap)
             if rolling is None:
                 logits = head.forward_gates(x_gates.unsqueeze(1))
             else:
@@ -932,6 +942,10 @@ class StreamingEngine:
                 # then if it holds all but one frame now
                 ready = len(self.gates) + 1 >= self.gates.capacity
             else:
+                if self.model.intent.motion:
+                    # the frame the push overwrites comes before the window's first
+                    self._before = self.ring.data[self.ring.next].clone() \
+                        if self.ring.full else None
                 self.ring.push(tap[0])
                 ready = self.ring.full
             timings['trunk'] = (start, time.perf_counter())

@@ -21,8 +21,8 @@ from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
 from pedmtl_ros.compare import window_table
 from pedmtl_ros.config import PIE_CLASSES
 from pedmtl_ros.data import pie
-from pedmtl_ros.data.frames import (frame_step, FrameCache, split_videos, video_targets,
-                                    window_samples)
+from pedmtl_ros.data.frames import (frame_before, frame_step, FrameCache, split_videos,
+                                    video_targets, window_samples)
 from pedmtl_ros.errors import InputError
 from pedmtl_ros.inference import detections_from_raw
 from pedmtl_ros.metrics import (APTable, average_precision, binary_metrics,
@@ -167,7 +167,11 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
         for start in range(0, len(wanted), batch):
             chunk = wanted[start:start + batch]
             window = torch.stack([taps[f // step - seq + 1:f // step + 1] for f in chunk])
-            p = intention_probs(model.intent(window.to(device)).float()).cpu()
+            # a head with motion input: each window's frame before its first as well
+            before = torch.stack([taps[frame_before(f, step, seq) // step] for f in chunk]) \
+                if model.intent.motion else None
+            p = intention_probs(model.intent(window.to(device), None if before is None else
+                                             before.to(device)).float()).cpu()
             for f, pf in zip(chunk, p):
                 probs[(vi, f)] = pf  # [A, H, W]
     if bar:

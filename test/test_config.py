@@ -28,6 +28,7 @@ def test_model_config_is_frozen():
     ({'lstm_deep_input_kernel': 4}, 'lstm_deep_input_kernel'),
     ({'lstm_deep_input_kernel': -3}, 'lstm_deep_input_kernel'),
     ({'anchor_assignment': 'nearest'}, 'anchor_assignment'),
+    ({'lstm_motion': 1}, 'lstm_motion'), ({'lstm_motion': 'yes'}, 'lstm_motion'),
 ])
 def test_model_config_rejects_bad_values(change, message):
     with pytest.raises(ValueError, match=message):
@@ -69,6 +70,15 @@ def test_model_config_from_json_without_anchor_assignment_means_darknets():
     text = text.replace('"anchor_assignment": "free", ', '')
     assert 'anchor_assignment' not in text
     assert ModelConfig.from_json(text).anchor_assignment == 'best'
+
+
+def test_model_config_from_json_without_lstm_motion_means_the_maps_alone():
+    text = tiny_config(lstm_motion=True).to_json()
+    assert ModelConfig.from_json(text).lstm_motion is True
+    text = text.replace('"lstm_motion": true, ', '')
+    assert 'lstm_motion' not in text
+    config = ModelConfig.from_json(text)
+    assert config.lstm_motion is False and not MultitaskNet(config).intent.motion
 
 
 def test_model_config_from_json_rejects_unknown_keys():

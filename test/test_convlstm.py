@@ -72,6 +72,39 @@ def test_convlstm_head_depends_on_frame_order():
     assert not torch.allclose(head(seq), head(seq.flip(1)))
 
 
+@pytest.mark.parametrize('pool', [1, 2])
+def test_convlstm_head_motion_steps_equal_the_window_with_its_frame_before(pool):
+    torch.manual_seed(0)
+    head = ConvLSTMHead(6, hidden=(4, 3), kernel=3, pool=pool, input_kernel=1, motion=True)
+    assert head.cells[0].input_conv.in_channels == 12  # the maps and their changes
+    seq, before = torch.randn(2, 5, 6, 4, 8), torch.randn(2, 6, 4, 8)
+    # frame by frame, as the engine projects them: each from the frame before it
+    earlier = [before] + list(seq.unbind(1))[:-1]
+    gates = torch.stack([head.input_gates(x, e) for x, e in zip(seq.unbind(1), earlier)], 1)
+    torch.testing.assert_close(head.forward_gates(gates), head(seq, before))
+    # without a frame before, the first frame's change is zero: as if it came twice
+    torch.testing.assert_close(head(seq), head(seq, seq[:, 0]))
+    assert not torch.allclose(head(seq), head(seq, before))
+
+
+def test_convlstm_head_motion_change_is_of_the_pooled_maps():
+    torch.manual_seed(0)
+    head = ConvLSTMHead(3, hidden=(4,), kernel=1, pool=2, motion=True)
+    x, before = torch.randn(1, 3, 4, 4), torch.randn(1, 3, 4, 4)
+    with torch.no_grad():
+        head.cells[0].input_conv.weight[:, :3].zero_()  # the maps' half: only the change
+    pooled = torch.nn.functional.avg_pool2d(x - before, 2)
+    want = head.cells[0].input_conv(torch.cat([torch.zeros_like(pooled), pooled], 1))
+    torch.testing.assert_close(head.input_gates(x, before), want)
+
+
+def test_convlstm_head_without_motion_ignores_the_frame_before():
+    head = _head()
+    seq = torch.randn(1, 3, 6, 3, 4)
+    assert not head.motion and head.cells[0].input_conv.in_channels == 6
+    torch.testing.assert_close(head(seq, torch.randn(1, 6, 3, 4)), head(seq))
+
+
 def test_convlstm_head_pool_runs_on_pooled_map_and_repeats_logits():
     torch.manual_seed(3)
     pooled = ConvLSTMHead(6, hidden=(4, 3), kernel=3, pool=2).eval()
@@ -90,17 +123,18 @@ def test_convlstm_head_pool_runs_on_pooled_map_and_repeats_logits():
 @pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason='needs oneDNN')
 @pytest.mark.parametrize('fold', [False, True])
 @pytest.mark.parametrize('pool', [1, 2])
-def test_convlstm_head_packed_convolutions_keep_the_logits(pool, fold):
+@pytest.mark.parametrize('motion', [False, True])
+def test_convlstm_head_packed_convolutions_keep_the_logits(pool, fold, motion):
     from pedmtl_ros.model.onednn import PackedConv2d
-    head = ConvLSTMHead(6, hidden=(4, 5, 3), kernel=3, pool=pool).eval()
-    seq = torch.randn(1, 4, 6, 6, 8)
+    head = ConvLSTMHead(6, hidden=(4, 5, 3), kernel=3, pool=pool, motion=motion).eval()
+    seq, before = torch.randn(1, 4, 6, 6, 8), torch.randn(1, 6, 6, 8)
     with torch.inference_mode():
-        want = head(seq)
+        want = head(seq, before)
         if fold:  # each cell's tanh as a sigmoid first, as the optimized engine runs it
             head.fold_tanh()
-            torch.testing.assert_close(head(seq), want, atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(head(seq, before), want, atol=1e-5, rtol=1e-5)
         assert head.pack_convolutions((6, 8)) == 2 * len(head.cells) + 1
-        got = head(seq)
+        got = head(seq, before)
     assert all(isinstance(getattr(cell, name), PackedConv2d) for cell in head.cells
                for name in ('input_conv', 'hidden_conv'))
     assert isinstance(head.out, PackedConv2d)  # the readout too

@@ -341,10 +341,65 @@ def test_engine_rejects_bad_image_and_device(tiny_model):
         StreamingEngine(tiny_model, device='tpu')
 
 
+@pytest.mark.parametrize('optimize', [False, True])
+def test_engine_motion_head_takes_each_change_from_the_frame_before(tiny_model, optimize,
+                                                                    monkeypatch):
+    from pedmtl_ros.inference import preprocess
+    from pedmtl_ros.model.convlstm import ConvLSTMHead
+    from pedmtl_ros.model.multitask import intention_probs
+    model = _variant(tiny_model, {'lstm_motion': True})
+    frames, t = _frames(11), model.config.seq_len
+    # what the head is given: optimized, each frame's tap and the one it takes the change
+    # from; on the reference path, each window and the tap of the frame before its first
+    seen = []
+    method = 'input_gates' if optimize else 'forward'
+    original = getattr(ConvLSTMHead, method)
+
+    def spy(head, x, previous=None):
+        seen.append((x.clone(), None if previous is None else previous.clone()))
+        return original(head, x, previous)
+
+    monkeypatch.setattr(ConvLSTMHead, method, spy)
+    with StreamingEngine(model, conf_threshold=0.0, nms_threshold=1.0, max_detections=1000,
+                         optimize=optimize) as engine:
+        results = []
+        for index, frame in enumerate(frames):
+            if index == 6:  # a gap: the stream starts again, with no frame before
+                engine.reset()
+            results.append(engine.process(frame))
+    if optimize:  # a call a frame
+        assert len(seen) == len(frames)
+        for index, (tap, before) in enumerate(seen):
+            if index in (0, 6):
+                assert before is None
+            else:
+                torch.testing.assert_close(before, seen[index - 1][0], atol=0, rtol=0)
+    else:  # a call a full window: frames t-1..5, and 6+t-1..10 after the reset
+        ends = [i for i in range(len(frames)) if i >= t - 1 and not (6 <= i < 6 + t - 1)]
+        assert len(seen) == len(ends)
+        for call, (end, (window, before)) in enumerate(zip(ends, seen)):
+            if end in (t - 1, 6 + t - 1):  # the stream began with the window
+                assert before is None
+            else:  # the first frame of the window one frame before
+                torch.testing.assert_close(before, seen[call - 1][0][:, 0], atol=0, rtol=0)
+    # and the intention is the model's over the window and the frame before it
+    images = [preprocess(f, (64, 96)) for f in frames]  # each [1, 3, H_in, W_in]
+    for last, before in [(t - 1, None), (t, 0), (5, 1), (6 + t - 1, None), (10, 6)]:
+        clip = torch.cat(images[last - t + 1:last + 1]).unsqueeze(0)
+        with torch.no_grad():
+            _, intent = model(clip, None if before is None else images[before])
+        p = intention_probs(intent)[0]
+        assert results[last].intent_ready and results[last].pedestrians
+        for record in results[last].pedestrians:
+            i, j, k = record.cell
+            assert record.p_cross == pytest.approx(p[k, i, j].item(), abs=1e-4), last
+
+
 @pytest.mark.parametrize('overrides,batch', [({}, None), ({}, 2), ({'intent_pool': 2}, None),
                                              ({'lstm_input_kernel': 1}, None),
                                              ({'lstm_input_kernel': 1,
-                                               'lstm_deep_input_kernel': 1}, None)])
+                                               'lstm_deep_input_kernel': 1}, None),
+                                             ({'lstm_motion': True}, None)])
 def test_engine_optimized_path_equals_reference(tiny_model, overrides, batch, monkeypatch):
     import pedmtl_ros.engine as engine_module
     if batch is not None:  # the windows under way in batches of 2 (of 2 and 1 for T = 4)
@@ -480,7 +535,8 @@ def test_check_precision_warns_where_bfloat16_is_emulated(monkeypatch, recwarn):
 
 @pytest.mark.parametrize('overrides,batch', [({}, None), ({}, 2),
                                              ({'lstm_input_kernel': 1,
-                                               'lstm_deep_input_kernel': 1}, None)])
+                                               'lstm_deep_input_kernel': 1}, None),
+                                             ({'lstm_motion': True}, 2)])
 def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model, overrides, batch,
                                                                      background_steps,
                                                                      monkeypatch):

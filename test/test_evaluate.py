@@ -15,6 +15,7 @@ from pedmtl_ros.evaluate import (AP_IOUS, evaluate, format_result, HEIGHT_BINS,
                                  parse_layers)
 from pedmtl_ros.metrics import auc
 from pedmtl_ros.model.box_coding import encode_targets
+from pedmtl_ros.model.convlstm import ConvLSTMHead
 from pedmtl_ros.model.multitask import MultitaskNet
 from pedmtl_ros.train import assignment_order
 import pytest
@@ -133,6 +134,32 @@ def test_evaluate_reads_intention_where_the_anchor_assignment_puts_each_pedestri
         want['free'].append(int(free['anchor'][list(order).index(row)]))
     assert read == want
     assert read['best'] != read['free']  # the set has pedestrians that share a slot
+
+
+def test_evaluate_gives_a_motion_head_the_frame_before_each_window(setup, tmp_path,
+                                                                   monkeypatch):
+    root, _, cache = setup
+    torch.manual_seed(0)
+    path = tmp_path / 'motion.safetensors'
+    save_checkpoint(path, MultitaskNet(tiny_config(tap_layer=4, lstm_motion=True)), fps=10.0)
+    seen = []  # each window's taps [T, C, H, W] and those of the frame before it
+    forward = ConvLSTMHead.forward
+
+    def recording(head, sequence, previous=None):
+        assert previous is not None and previous.shape == sequence[:, 0].shape
+        seen.extend(zip(sequence, previous))
+        return forward(head, sequence, previous)
+
+    monkeypatch.setattr(ConvLSTMHead, 'forward', recording)
+    result = evaluate(root, path, cache_dir=cache, progress=False)
+    assert result['rows']['all peds']['count'] > 0
+    # a window ending a sample after the one before it (the test split's windows start at
+    # every sample) takes that window's first frame as its frame before
+    follows = [(a, b) for a, b in zip(seen, seen[1:]) if torch.equal(a[0][1:], b[0][:-1])]
+    assert follows
+    for (window, _), (_, before) in follows:
+        assert torch.equal(before, window[0])
+        assert not torch.equal(before, window[1])
 
 
 def test_eval_cli_json_and_layer_sweep(setup, capsys, tmp_path):
