@@ -4,21 +4,33 @@
 As in PIEPredict the crop encoder is a frozen VGG16 whose 7x7x512 features are extracted once;
 only the ConvLSTM, the box LSTM and the head train. ImageNet weights cannot be downloaded
 here, so the frozen VGG16 is *randomly initialised* (seeded) unless ``--vgg-weights`` names a
-safetensors file of its state dict. Tracking is the annotations' (oracle), boxes are the
-ground truth's, and the windows and metrics are :mod:`pedmtl_ros.evaluate`'s.
+safetensors file of its state dict. Tracking is the annotations' (oracle), and the windows
+and metrics are :mod:`pedmtl_ros.evaluate`'s. The boxes are the annotations' by default, or,
+as the paper and issue #5 have them, a detector's: each annotated pedestrian takes the
+detection matched to it in each frame (:func:`assign_detections`), and holds its nearest
+matched box where the detector missed it (:func:`held_boxes`).
 """
 
+import copy
+from dataclasses import replace
 import json
 from pathlib import Path
 
 import numpy as np
+from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import frame_step, FrameCache, split_videos, video_targets
+from pedmtl_ros.engine import prepare_detector
 from pedmtl_ros.evaluate import ROWS
+from pedmtl_ros.inference import detections_from_raw
 from pedmtl_ros.metrics import binary_metrics
 from pedmtl_ros.model.sequential import crop_pedestrian, SequentialIntent
 from pedmtl_ros.progress import Progress
+from pedmtl_ros.tracking import iou_matrix
 import torch
+
+BOX_SOURCES = ('truth', 'detector')  # where the baseline's boxes come from
+MATCH_IOU = 0.5  # the IoU a detection needs to stand for an annotated pedestrian (VOC's)
 
 
 def _tracks(dataset, split, step, seq_len, min_height=0.0):
@@ -60,6 +72,166 @@ def _features(model, cache, dataset, tracks, size_of, progress):
     return feats
 
 
+def assign_detections(det_boxes, det_scores, gt_boxes, iou_threshold=MATCH_IOU):
+    """
+    Give each ground-truth box the detection matched to it, as VOC's AP matches them.
+
+    In falling score order, each detection takes the free ground-truth box it overlaps most,
+    where that IoU reaches ``iou_threshold``.
+
+    :param det_boxes: ``[K, 4]`` xyxy pixels
+    :param det_scores: ``[K]``
+    :param gt_boxes: ``[M, 4]`` xyxy pixels
+    :param iou_threshold: the IoU a match needs
+    :returns: ``[M]`` int, each ground-truth box's detection index, -1 where none matched
+    """
+    match = np.full(len(gt_boxes), -1, dtype=np.int64)
+    if len(det_boxes) and len(gt_boxes):
+        iou = iou_matrix(det_boxes, gt_boxes)  # [K, M]
+        for d in np.argsort(-np.asarray(det_scores), kind='stable'):
+            free = np.where(match >= 0, -1.0, iou[d])
+            best = int(np.argmax(free))
+            if free[best] >= iou_threshold:
+                match[best] = d
+    return match
+
+
+def held_boxes(boxes, found):
+    """
+    Fill a track's frames that have no detection from its nearest detected frame.
+
+    A frame takes the last detected box before it, as a tracker that holds a lost track's box
+    would, and frames before the first detection take that first one.
+
+    :param boxes: ``[n, 4]`` the track's boxes, read where ``found``
+    :param found: ``[n]`` bool, the frames with a detection
+    :returns: ``[n, 4]``, or ``None`` when no frame has one
+    """
+    found = np.asarray(found, dtype=bool)
+    if not found.any():
+        return None
+    last = np.maximum.accumulate(np.where(found, np.arange(len(found)), -1))
+    last[last < 0] = int(np.argmax(found))  # before the first detection: the first
+    return np.asarray(boxes)[last]
+
+
+class DetectorBoxes:
+    """
+    A detector's boxes for the annotated pedestrians' tracks, each frame detected once.
+
+    :param checkpoint: the checkpoint whose detector runs (the shipped weights by default)
+    :param cache_dir: the frame cache
+    :param fps: the frame rate of the windows
+    :param conf_threshold: the detections' minimum score (the node's default)
+    :param nms_threshold: NMS IoU threshold (the node's default)
+    """
+
+    def __init__(self, checkpoint, cache_dir, fps, conf_threshold=0.25, nms_threshold=0.45):
+        """Load the detector, optimized for the CPU as the engine runs it."""
+        self.checkpoint = str(checkpoint or default_checkpoint())
+        loaded = load_checkpoint(self.checkpoint)
+        self.detector = loaded['model'].detector.eval()
+        self.pedestrian_class = loaded['model'].config.pedestrian_class
+        self.fast = copy.deepcopy(self.detector)
+        prepare_detector(self.fast, torch.float32, (8, 3) + tuple(self.detector.input_size),
+                         'cpu')
+        self.cache_dir, self.fps = cache_dir, fps
+        self.conf_threshold, self.nms_threshold = conf_threshold, nms_threshold
+        # (dataset root, set, video, frame): {ped id: its detection's xyxy pixels}
+        self.found = {}
+
+    @torch.no_grad()
+    def detections(self, dataset, set_id, video_id, frames):
+        """
+        Detect the pedestrians in frames of a video.
+
+        :param dataset: the :class:`~pedmtl_ros.data.pie.PieDataset`
+        :param set_id: ``setXX``
+        :param video_id: ``video_XXXX``
+        :param frames: video frame numbers
+        :returns: per frame ``(boxes, scores)``: ``[K, 4]`` xyxy pixels of the annotations'
+            frame size and ``[K]``, the pedestrian detections after NMS
+        """
+        cache = FrameCache(dataset, self.cache_dir, self.detector.input_size, self.fps)
+        targets = video_targets(dataset, set_id, video_id)
+        size, out = (targets.height, targets.width), []
+        for start in range(0, len(frames), 8):
+            chunk = frames[start:start + 8]
+            images = np.stack([np.asarray(cache.frame(set_id, video_id, f)) for f in chunk])
+            # [B, H, W, 3] -> [B, 3, H, W]
+            x = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
+            _, trunk_cache = self.fast.trunk(x.contiguous(memory_format=torch.channels_last))
+            raw = self.fast.rest(trunk_cache)  # [B, A * (5 + C), H, W]
+            for b in range(len(chunk)):
+                found = detections_from_raw(raw[b:b + 1], self.detector, size,
+                                            self.conf_threshold, self.nms_threshold)
+                mine = (found.labels == self.pedestrian_class).cpu().numpy()
+                out.append((found.boxes.cpu().numpy()[mine], found.scores.cpu().numpy()[mine]))
+        return out
+
+    def _match(self, dataset, set_id, video_id, frames):
+        # each frame's detections matched to its annotated pedestrians, kept by ped id
+        targets = video_targets(dataset, set_id, video_id)
+        scale = np.array([targets.width, targets.height] * 2)
+        for frame, (boxes, scores) in zip(frames, self.detections(dataset, set_id, video_id,
+                                                                  frames)):
+            peds = np.asarray(targets.labels.get(frame, [])) == self.pedestrian_class
+            gt = targets.boxes[frame][peds] * scale if peds.any() else np.zeros((0, 4))
+            ids = [i for i, p in zip(targets.ped_ids.get(frame, []), peds) if p]
+            match = assign_detections(boxes, scores, gt)
+            self.found[(str(dataset.root), set_id, video_id, frame)] = {
+                i: boxes[m] for i, m in zip(ids, match) if m >= 0}
+
+    def tracks(self, dataset, tracks, step, progress=False):
+        """
+        Give tracks the detector's boxes at their sampled frames.
+
+        :param dataset: the :class:`~pedmtl_ros.data.pie.PieDataset` they come from
+        :param tracks: ``[(IntentTrack, keep, ends)]``, as the baseline lists them
+        :param step: the frame step
+        :param progress: draw a progress bar
+        :returns: ``(tracks, counts)``: the same list, each track's boxes at ``keep`` the
+            detector's (held where it missed), and ``{'frames', 'matched', 'matched_share',
+            'undetected_tracks'}``: the sampled frames, those with a matched detection, and the
+            tracks with none, which keep the annotations' boxes (so that the protocol's
+            windows stay the same)
+        """
+        root, wanted = str(dataset.root), {}
+        for track, keep, _ in tracks:
+            frames = wanted.setdefault((track.set_id, track.video_id), set())
+            frames.update(int(track.frames[i]) for i in keep
+                          if (root, track.set_id, track.video_id, int(track.frames[i]))
+                          not in self.found)
+        total = sum(len(frames) for frames in wanted.values())
+        bar = Progress('detecting pedestrians', total) if progress and total else None
+        for (set_id, video_id), frames in sorted(wanted.items()):
+            if frames:
+                self._match(dataset, set_id, video_id, sorted(frames))
+                if bar:
+                    bar.update(len(frames))
+        if bar:
+            bar.close()
+        out, counts = [], {'frames': 0, 'matched': 0, 'undetected_tracks': 0}
+        for track, keep, ends in tracks:
+            frames = [int(track.frames[i]) for i in keep]
+            hits = [self.found[(root, track.set_id, track.video_id, f)].get(track.ped_id)
+                    for f in frames]
+            found = np.array([h is not None for h in hits])
+            boxes = np.stack([np.zeros(4) if h is None else h for h in hits])
+            held = held_boxes(boxes, found)
+            counts['frames'] += len(frames)
+            counts['matched'] += int(found.sum())
+            if held is None:
+                counts['undetected_tracks'] += 1
+                out.append((track, keep, ends))
+                continue
+            new = np.array(track.boxes, dtype=np.float64)  # [n, 4]
+            new[keep] = held
+            out.append((replace(track, boxes=new), keep, ends))
+        counts['matched_share'] = counts['matched'] / max(counts['frames'], 1)
+        return out, counts
+
+
 def _windows(tracks, feats, seq_len):
     rows = []
     for track, keep, ends in tracks:
@@ -79,7 +251,7 @@ def _batch(rows, feats):
 
 def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60, batch=16,
                  lr=1e-3, seed=0, cache_dir=None, vgg_weights=None, progress=True, log=print,
-                 test_root=None, patience=10):
+                 test_root=None, patience=10, boxes='truth', detector=None):
     """
     Train the sequential baseline on train/val, evaluate on test.
 
@@ -99,13 +271,21 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
     :param test_root: evaluate on this dataset's test split instead of ``root``'s
     :param patience: stop after this many epochs without a lower validation loss (``None``:
         never)
+    :param boxes: ``truth`` (the annotations') or ``detector`` (:class:`DetectorBoxes`), for
+        training and test alike
+    :param detector: the checkpoint whose detector gives the boxes (``None``: the shipped
+        weights)
     :returns: a JSON-ready dict of the evaluation rows, as :func:`pedmtl_ros.evaluate.evaluate`
-    :raises ValueError: for a patience under 1
+    :raises ValueError: for a patience under 1 or an unknown box source
     """
     from safetensors.torch import load_file, save_file
     from pedmtl_ros.train import default_cache_dir
     if patience is not None and patience < 1:
         raise ValueError(f'patience must be at least 1 (or None), got {patience}')
+    if boxes not in BOX_SOURCES:
+        raise ValueError(f'boxes must be one of {BOX_SOURCES}, got {boxes!r}')
+    if detector and boxes != 'detector':
+        raise ValueError('a detector checkpoint gives boxes only with boxes="detector"')
     torch.manual_seed(seed)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -127,6 +307,16 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
             for t in pie.balance([t[0] for t in tracks['train']], seed)}
     tracks['train'] = [t for t in tracks['train']
                        if (t[0].set_id, t[0].video_id, t[0].ped_id) in kept]
+    found = DetectorBoxes(detector, cache_dir or default_cache_dir(), fps) \
+        if boxes == 'detector' else None
+    box_counts = {}  # with a detector's boxes, what it gave each split's tracks
+    if found is not None:
+        for split in tracks:
+            tracks[split], box_counts[split] = found.tracks(dataset, tracks[split], step,
+                                                            progress)
+            log(f'detector boxes, {split}: {box_counts[split]["matched"]} of '
+                f'{box_counts[split]["frames"]} track frames detected, '
+                f'{box_counts[split]["undetected_tracks"]} tracks never')
     feats = _features(model, cache, dataset, [t for s in tracks.values() for t in s], size_of,
                       progress)
     train_rows = _windows(tracks['train'], feats, seq_len)
@@ -169,7 +359,7 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
                         if not vgg_weights else str(vgg_weights)})
     weights = 'random frozen' if not vgg_weights else 'given'
     result = {'model': f'sequential ({model.name}, {weights} VGG weights)', 'fps': fps,
-              'seq_len': seq_len, 'rows': {}}
+              'seq_len': seq_len, 'boxes': boxes, 'rows': {}}
     if test_root is not None:
         dataset = pie.PieDataset(test_root)
         cache = FrameCache(dataset, cache_dir or default_cache_dir(), (360, 640), fps)
@@ -179,6 +369,9 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
     for name, min_height in ROWS:
         rows_tracks = [t for t in _tracks(dataset, 'test', step, seq_len, min_height)
                        if (t[0].set_id, t[0].video_id) in size_of]
+        if found is not None:
+            rows_tracks, counts = found.tracks(dataset, rows_tracks, step, progress)
+            box_counts.setdefault('test', counts)  # the all-peds row's: every test track
         row_feats = _features(model, cache, dataset, rows_tracks, size_of, False)
         windows = _windows(rows_tracks, row_feats, seq_len)
         scores, labels = [], []
@@ -188,6 +381,10 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
                 scores += model.head_from_features(f, b).tolist()
                 labels += y.int().tolist()
         result['rows'][name] = binary_metrics(labels, scores, groups=[w[0] for w in windows])
+    if found is not None:
+        result['detector_boxes'] = {'checkpoint': found.checkpoint, 'match_iou': MATCH_IOU,
+                                    'conf_threshold': found.conf_threshold,
+                                    'nms_threshold': found.nms_threshold, **box_counts}
     all_peds = result['rows'][ROWS[0][0]]
     result.update({k: all_peds[k] for k in ('accuracy', 'f1', 'auc', 'balanced_accuracy',
                                             'trivial_accuracy', 'trivial_f1')})

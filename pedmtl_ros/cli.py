@@ -429,10 +429,16 @@ def cmd_baseline(args):
     result = run_baseline(args.root, args.out, args.fps, width_divisor=args.vgg_divisor,
                           epochs=args.epochs, patience=args.patience or None, seed=args.seed,
                           cache_dir=args.cache,
-                          vgg_weights=args.vgg_weights, test_root=args.test_root)
+                          vgg_weights=args.vgg_weights, test_root=args.test_root,
+                          boxes=args.boxes, detector=args.detector)
     result.update({'checkpoint': str(Path(args.out) / 'baseline.safetensors'), 'split': 'test',
                    'tap_layer': '-', 'map50': {}})
     print(format_result(result).replace('tap conv -, ', ''))
+    for split, counts in result.get('detector_boxes', {}).items():
+        if isinstance(counts, dict):
+            print(f'detector boxes, {split}: {counts["matched"]} of {counts["frames"]} track '
+                  f'frames detected ({counts["matched_share"]:.1%}), '
+                  f'{counts["undetected_tracks"]} tracks never (annotated boxes kept)')
     return 0
 
 
@@ -654,6 +660,12 @@ def build_parser():
                           help='stop after this many epochs without a lower validation loss '
                                '(10; 0: never)')
     baseline.add_argument('--test-root', help='evaluate on the test split of this dataset')
+    baseline.add_argument('--boxes', choices=('truth', 'detector'), default='truth',
+                          help="the pedestrians' boxes: the annotations' (truth), or a "
+                               "detector's matched to them, held where it missed (detector)")
+    baseline.add_argument('--detector',
+                          help='the checkpoint whose detector gives --boxes detector (default: '
+                               'the shipped weights)')
     baseline.add_argument('--seed', type=int, default=0)
     baseline.add_argument('--cache', help='frame cache directory')
     baseline.set_defaults(func=cmd_baseline)

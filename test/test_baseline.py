@@ -1,15 +1,26 @@
 """The sequential baseline run: trains, evaluates on the protocol windows, saves."""
 
-from pedmtl_ros.baseline import run_baseline
+from conftest import tiny_config
+import numpy as np
+from pedmtl_ros.baseline import assign_detections, DetectorBoxes, held_boxes, run_baseline
+from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.data import pie
+from pedmtl_ros.data.frames import video_targets
 from pedmtl_ros.data.synthetic import generate, SynthConfig
+from pedmtl_ros.model.multitask import MultitaskNet
 import pytest
+import torch
 
 
-def test_baseline_trains_and_reports_honest_rows(tmp_path):
+def _mini(tmp_path):
     root = tmp_path / 'mini'
     generate(root, SynthConfig(videos=3, seconds=4.0, width=640, height=360, seed=31,
                                sets=('set01', 'set05', 'set03'), pedestrians=(4, 6)))
+    return root
+
+
+def test_baseline_trains_and_reports_honest_rows(tmp_path):
+    root = _mini(tmp_path)
     lines = []
     result = run_baseline(root, tmp_path / 'run', seq_len=4, width_divisor=16, epochs=2,
                           cache_dir=tmp_path / 'cache', progress=False, log=lines.append)
@@ -29,9 +40,7 @@ def test_baseline_trains_and_reports_honest_rows(tmp_path):
 
 
 def test_baseline_stops_after_patience_epochs_without_a_lower_validation_loss(tmp_path):
-    root = tmp_path / 'mini'
-    generate(root, SynthConfig(videos=3, seconds=4.0, width=640, height=360, seed=31,
-                               sets=('set01', 'set05', 'set03'), pedestrians=(4, 6)))
+    root = _mini(tmp_path)
     lines = []
     # no learning: every epoch's validation loss is the first one's, never lower
     run_baseline(root, tmp_path / 'run', seq_len=4, width_divisor=16, epochs=9, lr=0.0,
@@ -41,3 +50,95 @@ def test_baseline_stops_after_patience_epochs_without_a_lower_validation_loss(tm
     assert len({line.split('val ')[1] for line in lines[:3]}) == 1
     with pytest.raises(ValueError, match='patience must be at least 1'):
         run_baseline(root, tmp_path / 'run', patience=0)
+
+
+def test_assign_detections_gives_each_box_its_best_free_detection_by_score():
+    gt = np.array([[0, 0, 10, 10], [20, 0, 30, 10], [50, 50, 60, 60]], dtype=float)
+    det = np.array([[1, 0, 11, 10],  # the first box's, IoU 0.82
+                    [0, 0, 10, 10],  # the first box's too, exact but scored lower
+                    [21, 0, 31, 10],  # the second box's
+                    [40, 40, 45, 45]])  # nobody's
+    scores = np.array([0.9, 0.5, 0.8, 0.99])
+    assert assign_detections(det, scores, gt).tolist() == [0, 2, -1]
+    # a box overlapped under the threshold stays unmatched
+    assert assign_detections(det[2:3], scores[2:3], gt, iou_threshold=0.9).tolist() == [-1] * 3
+    assert assign_detections(np.zeros((0, 4)), np.zeros(0), gt).tolist() == [-1] * 3
+    assert assign_detections(det, scores, np.zeros((0, 4))).tolist() == []
+
+
+def test_held_boxes_hold_the_last_detected_box_and_take_the_first_before_it():
+    boxes = np.arange(20, dtype=float).reshape(5, 4)
+    held = held_boxes(boxes, [False, True, False, False, True])
+    assert held.tolist() == [boxes[1].tolist()] * 4 + [boxes[4].tolist()]
+    assert held_boxes(boxes, [False] * 5) is None
+
+
+def test_detector_boxes_replace_the_tracks_boxes_where_detected(tmp_path, monkeypatch):
+    root = _mini(tmp_path)
+    torch.manual_seed(0)
+    checkpoint = tmp_path / 'tiny.safetensors'
+    save_checkpoint(checkpoint, MultitaskNet(tiny_config()), fps=10.0)
+    dataset = pie.PieDataset(root)
+    shift = np.array([0.5, 0.25, 0.5, 0.25])
+
+    def detections(self, dataset, set_id, video_id, frames):
+        # every annotated pedestrian, moved 0.5 px right and 0.25 down, on even frames; none on
+        # odd ones
+        targets = video_targets(dataset, set_id, video_id)
+        scale = np.array([targets.width, targets.height] * 2)
+        out = []
+        for frame in frames:
+            peds = np.asarray(targets.labels.get(frame, [])) == 0
+            boxes = targets.boxes[frame][peds] * scale + shift if peds.any() and \
+                frame % 2 == 0 else np.zeros((0, 4))
+            out.append((boxes, np.ones(len(boxes))))
+        return out
+
+    monkeypatch.setattr(DetectorBoxes, 'detections', detections)
+    found = DetectorBoxes(checkpoint, tmp_path / 'cache', 10.0)
+    tracks = []
+    for track in dataset.intention_tracks('test'):
+        keep = list(range(len(track.frames)))  # every frame, odd ones among them
+        tracks.append((track, keep, keep[-1:]))
+    out, counts = found.tracks(dataset, tracks, step=1)
+    assert counts['frames'] == sum(len(t.frames) for t, _, _ in tracks) > 0
+    even = sum(int((t.frames % 2 == 0).sum()) for t, _, _ in tracks)
+    assert counts['matched'] == even and counts['undetected_tracks'] == 0
+    for (track, keep, ends), (new, new_keep, new_ends) in zip(tracks, out):
+        assert (new_keep, new_ends) == (keep, ends) and new.ped_id == track.ped_id
+        for i, frame in enumerate(track.frames.tolist()):
+            # a detected frame's box is its detection; a missed one holds the one before
+            source = i if frame % 2 == 0 else (i - 1 if i else i + 1)
+            np.testing.assert_allclose(new.boxes[i], track.boxes[source] + shift)
+
+
+def test_baseline_on_detector_boxes_reports_what_the_detector_gave(tmp_path):
+    root = _mini(tmp_path)
+    torch.manual_seed(0)
+    checkpoint = tmp_path / 'tiny.safetensors'
+    save_checkpoint(checkpoint, MultitaskNet(tiny_config()), fps=10.0)
+    lines = []
+    result = run_baseline(root, tmp_path / 'run', seq_len=4, width_divisor=16, epochs=1,
+                          cache_dir=tmp_path / 'cache', progress=False, log=lines.append,
+                          boxes='detector', detector=checkpoint)
+    assert result['boxes'] == 'detector'
+    found = result['detector_boxes']
+    assert found['checkpoint'] == str(checkpoint)
+    dataset = pie.PieDataset(root)
+    for split in ('train', 'val', 'test'):
+        counts = found[split]
+        assert 0 <= counts['matched'] <= counts['frames'] and counts['frames'] > 0
+        assert counts['matched_share'] == counts['matched'] / counts['frames']
+    sampled = sum(len([f for f in t.frames.tolist() if f % 3 == 0])
+                  for t in dataset.intention_tracks('test')
+                  if len([f for f in t.frames.tolist() if f % 3 == 0]) >= 4)
+    assert found['test']['frames'] == sampled
+    assert sum(line.startswith('detector boxes, ') for line in lines) == 2  # train and val
+    assert result['rows']['all peds']['count'] > 0
+
+
+def test_baseline_refuses_an_unknown_box_source_and_a_detector_without_it(tmp_path):
+    with pytest.raises(ValueError, match='boxes must be one of'):
+        run_baseline(tmp_path, tmp_path / 'run', boxes='tracker')
+    with pytest.raises(ValueError, match='only with boxes="detector"'):
+        run_baseline(tmp_path, tmp_path / 'run', detector='x.safetensors')
