@@ -7,8 +7,10 @@ here, so the frozen VGG16 is *randomly initialised* (seeded) unless ``--vgg-weig
 safetensors file of its state dict. Tracking is the annotations' (oracle), and the windows
 and metrics are :mod:`pedmtl_ros.evaluate`'s. The boxes are the annotations' by default, or,
 as the paper and issue #5 have them, a detector's: each annotated pedestrian takes the
-detection matched to it in each frame (:func:`assign_detections`), and holds its nearest
-matched box where the detector missed it (:func:`held_boxes`).
+detection matched to it in each frame (:func:`assign_detections`), and where the detector
+missed it holds its last matched box (``detector``, :func:`held_boxes`) or coasts on the
+node's tracker's constant-velocity filter (``tracked``,
+:func:`~pedmtl_ros.tracking.coasted_boxes`).
 """
 
 import copy
@@ -26,10 +28,10 @@ from pedmtl_ros.inference import detections_from_raw
 from pedmtl_ros.metrics import binary_metrics
 from pedmtl_ros.model.sequential import crop_pedestrian, SequentialIntent
 from pedmtl_ros.progress import Progress
-from pedmtl_ros.tracking import iou_matrix
+from pedmtl_ros.tracking import coasted_boxes, iou_matrix
 import torch
 
-BOX_SOURCES = ('truth', 'detector')  # where the baseline's boxes come from
+BOX_SOURCES = ('truth', 'detector', 'tracked')  # where the baseline's boxes come from
 MATCH_IOU = 0.5  # the IoU a detection needs to stand for an annotated pedestrian (VOC's)
 
 
@@ -124,9 +126,12 @@ class DetectorBoxes:
     :param fps: the frame rate of the windows
     :param conf_threshold: the detections' minimum score (the node's default)
     :param nms_threshold: NMS IoU threshold (the node's default)
+    :param coast: fill missed frames with the track's filter (:func:`coasted_boxes`) instead
+        of holding its last matched box (:func:`held_boxes`)
     """
 
-    def __init__(self, checkpoint, cache_dir, fps, conf_threshold=0.25, nms_threshold=0.45):
+    def __init__(self, checkpoint, cache_dir, fps, conf_threshold=0.25, nms_threshold=0.45,
+                 coast=False):
         """Load the detector, optimized for the CPU as the engine runs it."""
         self.checkpoint = str(checkpoint or default_checkpoint())
         loaded = load_checkpoint(self.checkpoint)
@@ -137,6 +142,7 @@ class DetectorBoxes:
                          'cpu')
         self.cache_dir, self.fps = cache_dir, fps
         self.conf_threshold, self.nms_threshold = conf_threshold, nms_threshold
+        self.fill = coasted_boxes if coast else held_boxes
         # (dataset root, set, video, frame): {ped id: its detection's xyxy pixels}
         self.found = {}
 
@@ -191,10 +197,10 @@ class DetectorBoxes:
         :param step: the frame step
         :param progress: draw a progress bar
         :returns: ``(tracks, counts)``: the same list, each track's boxes at ``keep`` the
-            detector's (held where it missed), and ``{'frames', 'matched', 'matched_share',
-            'undetected_tracks'}``: the sampled frames, those with a matched detection, and the
-            tracks with none, which keep the annotations' boxes (so that the protocol's
-            windows stay the same)
+            detector's (held or coasted where it missed), and ``{'frames', 'matched',
+            'matched_share', 'undetected_tracks'}``: the sampled frames, those with a matched
+            detection, and the tracks with none, which keep the annotations' boxes (so that
+            the protocol's windows stay the same)
         """
         root, wanted = str(dataset.root), {}
         for track, keep, _ in tracks:
@@ -218,7 +224,7 @@ class DetectorBoxes:
                     for f in frames]
             found = np.array([h is not None for h in hits])
             boxes = np.stack([np.zeros(4) if h is None else h for h in hits])
-            held = held_boxes(boxes, found)
+            held = self.fill(boxes, found)
             counts['frames'] += len(frames)
             counts['matched'] += int(found.sum())
             if held is None:
@@ -271,8 +277,8 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
     :param test_root: evaluate on this dataset's test split instead of ``root``'s
     :param patience: stop after this many epochs without a lower validation loss (``None``:
         never)
-    :param boxes: ``truth`` (the annotations') or ``detector`` (:class:`DetectorBoxes`), for
-        training and test alike
+    :param boxes: ``truth`` (the annotations'), ``detector`` (:class:`DetectorBoxes`, missed
+        frames held) or ``tracked`` (missed frames coasted), for training and test alike
     :param detector: the checkpoint whose detector gives the boxes (``None``: the shipped
         weights)
     :returns: a JSON-ready dict of the evaluation rows, as :func:`pedmtl_ros.evaluate.evaluate`
@@ -284,8 +290,9 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
         raise ValueError(f'patience must be at least 1 (or None), got {patience}')
     if boxes not in BOX_SOURCES:
         raise ValueError(f'boxes must be one of {BOX_SOURCES}, got {boxes!r}')
-    if detector and boxes != 'detector':
-        raise ValueError('a detector checkpoint gives boxes only with boxes="detector"')
+    if detector and boxes == 'truth':
+        raise ValueError('a detector checkpoint gives boxes only with boxes="detector" or '
+                         '"tracked"')
     torch.manual_seed(seed)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -307,8 +314,8 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
             for t in pie.balance([t[0] for t in tracks['train']], seed)}
     tracks['train'] = [t for t in tracks['train']
                        if (t[0].set_id, t[0].video_id, t[0].ped_id) in kept]
-    found = DetectorBoxes(detector, cache_dir or default_cache_dir(), fps) \
-        if boxes == 'detector' else None
+    found = DetectorBoxes(detector, cache_dir or default_cache_dir(), fps,
+                          coast=boxes == 'tracked') if boxes != 'truth' else None
     box_counts = {}  # with a detector's boxes, what it gave each split's tracks
     if found is not None:
         for split in tracks:

@@ -660,12 +660,13 @@ def build_parser():
                           help='stop after this many epochs without a lower validation loss '
                                '(10; 0: never)')
     baseline.add_argument('--test-root', help='evaluate on the test split of this dataset')
-    baseline.add_argument('--boxes', choices=('truth', 'detector'), default='truth',
+    baseline.add_argument('--boxes', choices=('truth', 'detector', 'tracked'), default='truth',
                           help="the pedestrians' boxes: the annotations' (truth), or a "
-                               "detector's matched to them, held where it missed (detector)")
+                               "detector's matched to them, holding the last one where it "
+                               "missed (detector) or coasting on the tracker's filter (tracked)")
     baseline.add_argument('--detector',
-                          help='the checkpoint whose detector gives --boxes detector (default: '
-                               'the shipped weights)')
+                          help='the checkpoint whose detector gives --boxes detector or tracked '
+                               '(default: the shipped weights)')
     baseline.add_argument('--seed', type=int, default=0)
     baseline.add_argument('--cache', help='frame cache directory')
     baseline.set_defaults(func=cmd_baseline)

@@ -161,6 +161,35 @@ class IoUTracker:
         return np.array(ids, dtype=np.int32)
 
 
+def coasted_boxes(boxes, found):
+    """
+    Run one known track's filter over its frames, coasting through those without a box.
+
+    The track is the one :class:`IoUTracker` keeps, its identity given (an oracle's): each
+    frame predicts, and a frame with a box corrects. Frames before the first box take it.
+
+    :param boxes: ``[n, 4]`` xyxy, read where ``found``
+    :param found: ``[n]`` bool, the frames that have a box
+    :returns: ``[n, 4]`` xyxy, the filter's box after each frame, or ``None`` when no frame
+        has one
+    """
+    found = np.asarray(found, dtype=bool)
+    if not found.any():
+        return None
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    z = [((x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1) for x1, y1, x2, y2 in boxes.tolist()]
+    first = int(np.argmax(found))
+    out = np.empty_like(boxes)
+    out[:first + 1] = boxes[first]
+    track = _Track(0, z[first])
+    for i in range(first + 1, len(boxes)):
+        track.predict()
+        if found[i]:
+            track.correct(z[i])
+        out[i] = track.box()
+    return out
+
+
 def count_id_switches(frames):
     """
     Count identity switches of predicted ids against ground-truth ids (CLEAR-MOT style).

@@ -8,6 +8,7 @@ from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import video_targets
 from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.model.multitask import MultitaskNet
+from pedmtl_ros.tracking import coasted_boxes
 import pytest
 import torch
 
@@ -101,6 +102,11 @@ def test_detector_boxes_replace_the_tracks_boxes_where_detected(tmp_path, monkey
         keep = list(range(len(track.frames)))  # every frame, odd ones among them
         tracks.append((track, keep, keep[-1:]))
     out, counts = found.tracks(dataset, tracks, step=1)
+    # coasting instead: each track's detections through the tracker's filter
+    coasting = DetectorBoxes(checkpoint, tmp_path / 'cache', 10.0, coast=True)
+    for (track, _, _), (new, _, _) in zip(tracks, coasting.tracks(dataset, tracks, step=1)[0]):
+        even = track.frames % 2 == 0
+        np.testing.assert_allclose(new.boxes, coasted_boxes(track.boxes + shift, even))
     assert counts['frames'] == sum(len(t.frames) for t, _, _ in tracks) > 0
     even = sum(int((t.frames % 2 == 0).sum()) for t, _, _ in tracks)
     assert counts['matched'] == even and counts['undetected_tracks'] == 0
@@ -140,5 +146,5 @@ def test_baseline_on_detector_boxes_reports_what_the_detector_gave(tmp_path):
 def test_baseline_refuses_an_unknown_box_source_and_a_detector_without_it(tmp_path):
     with pytest.raises(ValueError, match='boxes must be one of'):
         run_baseline(tmp_path, tmp_path / 'run', boxes='tracker')
-    with pytest.raises(ValueError, match='only with boxes="detector"'):
+    with pytest.raises(ValueError, match='only with boxes="detector" or "tracked"'):
         run_baseline(tmp_path, tmp_path / 'run', detector='x.safetensors')

@@ -2,7 +2,7 @@
 
 import numpy as np
 from pedmtl_ros import tracking
-from pedmtl_ros.tracking import count_id_switches, iou_matrix, IoUTracker
+from pedmtl_ros.tracking import coasted_boxes, count_id_switches, iou_matrix, IoUTracker
 import pytest
 
 
@@ -131,3 +131,20 @@ def test_tracker_iou_on_floats_equals_iou_matrix():
     b = a[::-1] + rng.normal(0, 4, a.shape)
     expected = iou_matrix(a, b)
     assert [[tracking._iou(p, q) for q in b.tolist()] for p in a.tolist()] == expected.tolist()
+
+
+def test_coasted_boxes_follow_a_steady_walker_through_misses():
+    # a box 10 px wide moving 2 px right a frame; the filter sees frames 0-5 and 9
+    truth = np.array([[2.0 * i, 0, 2.0 * i + 10, 20] for i in range(12)])
+    found = np.array([True] * 6 + [False] * 3 + [True] + [False] * 2)
+    boxes = np.where(found[:, None], truth, np.nan)
+    coasted = coasted_boxes(boxes, found)
+    held = truth[[0, 1, 2, 3, 4, 5, 5, 5, 5, 9, 9, 9]]
+    missed = ~found
+    # through the misses it keeps walking: nearer the truth than holding the last box
+    assert np.abs(coasted - truth)[missed].mean() < 0.5 * np.abs(held - truth)[missed].mean()
+    assert np.all(np.diff(coasted[5:9, 0]) > 0)
+    # before the first box, that box; without any, nothing
+    later = np.array([False, False, True, True])
+    assert coasted_boxes(truth[:4], later)[:3].tolist() == [truth[2].tolist()] * 3
+    assert coasted_boxes(truth[:4], [False] * 4) is None
