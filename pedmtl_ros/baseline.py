@@ -25,10 +25,10 @@ from pedmtl_ros.data.frames import frame_step, FrameCache, split_videos, video_t
 from pedmtl_ros.engine import prepare_detector
 from pedmtl_ros.evaluate import ROWS
 from pedmtl_ros.inference import detections_from_raw
-from pedmtl_ros.metrics import binary_metrics
+from pedmtl_ros.metrics import assign_detections, binary_metrics
 from pedmtl_ros.model.sequential import crop_pedestrian, SequentialIntent
 from pedmtl_ros.progress import Progress
-from pedmtl_ros.tracking import coasted_boxes, iou_matrix
+from pedmtl_ros.tracking import coasted_boxes
 import torch
 
 BOX_SOURCES = ('truth', 'detector', 'tracked')  # where the baseline's boxes come from
@@ -72,30 +72,6 @@ def _features(model, cache, dataset, tracks, size_of, progress):
     if bar:
         bar.close()
     return feats
-
-
-def assign_detections(det_boxes, det_scores, gt_boxes, iou_threshold=MATCH_IOU):
-    """
-    Give each ground-truth box the detection matched to it, as VOC's AP matches them.
-
-    In falling score order, each detection takes the free ground-truth box it overlaps most,
-    where that IoU reaches ``iou_threshold``.
-
-    :param det_boxes: ``[K, 4]`` xyxy pixels
-    :param det_scores: ``[K]``
-    :param gt_boxes: ``[M, 4]`` xyxy pixels
-    :param iou_threshold: the IoU a match needs
-    :returns: ``[M]`` int, each ground-truth box's detection index, -1 where none matched
-    """
-    match = np.full(len(gt_boxes), -1, dtype=np.int64)
-    if len(det_boxes) and len(gt_boxes):
-        iou = iou_matrix(det_boxes, gt_boxes)  # [K, M]
-        for d in np.argsort(-np.asarray(det_scores), kind='stable'):
-            free = np.where(match >= 0, -1.0, iou[d])
-            best = int(np.argmax(free))
-            if free[best] >= iou_threshold:
-                match[best] = d
-    return match
 
 
 def held_boxes(boxes, found):
@@ -184,7 +160,7 @@ class DetectorBoxes:
             peds = np.asarray(targets.labels.get(frame, [])) == self.pedestrian_class
             gt = targets.boxes[frame][peds] * scale if peds.any() else np.zeros((0, 4))
             ids = [i for i, p in zip(targets.ped_ids.get(frame, []), peds) if p]
-            match = assign_detections(boxes, scores, gt)
+            match = assign_detections(boxes, scores, gt, MATCH_IOU)
             self.found[(str(dataset.root), set_id, video_id, frame)] = {
                 i: boxes[m] for i, m in zip(ids, match) if m >= 0}
 

@@ -249,6 +249,33 @@ def average_precision(scores, matched, num_truth):
     return float(((mrec[steps + 1] - mrec[steps]) * mpre[steps + 1]).sum())
 
 
+def assign_detections(det_boxes, det_scores, gt_boxes, iou_threshold=0.5):
+    """
+    Give each ground-truth box the detection matched to it (VOC's greedy rule).
+
+    In falling score order, each detection takes the free ground-truth box it overlaps most,
+    where that IoU reaches ``iou_threshold``.
+
+    :param det_boxes: ``[K, 4]`` xyxy pixels
+    :param det_scores: ``[K]``
+    :param gt_boxes: ``[M, 4]`` xyxy pixels
+    :param iou_threshold: the IoU a match needs
+    :returns: ``[M]`` int, each ground-truth box's detection index, -1 where none matched
+    """
+    from pedmtl_ros.tracking import iou_matrix
+    det_boxes = np.asarray(det_boxes, dtype=np.float64).reshape(-1, 4)
+    gt_boxes = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 4)
+    match = np.full(len(gt_boxes), -1, dtype=np.int64)
+    if len(det_boxes) and len(gt_boxes):
+        iou = iou_matrix(det_boxes, gt_boxes)  # [K, M]
+        for d in np.argsort(-np.asarray(det_scores), kind='stable'):
+            free = np.where(match >= 0, -1.0, iou[d])
+            best = int(np.argmax(free))
+            if free[best] >= iou_threshold:
+                match[best] = d
+    return match
+
+
 def match_detections(det_boxes, det_scores, gt_boxes, iou_threshold=0.5, ignore_boxes=None):
     """
     Greedily match one image's detections of a class to its ground truth (VOC rule).
@@ -271,14 +298,8 @@ def match_detections(det_boxes, det_scores, gt_boxes, iou_threshold=0.5, ignore_
     matched = np.zeros(len(det_boxes), dtype=np.int64)
     if not len(det_boxes):
         return matched
-    if len(gt_boxes):
-        iou = iou_matrix(det_boxes, gt_boxes)
-        taken = np.zeros(len(gt_boxes), dtype=bool)
-        for d in np.argsort(-np.asarray(det_scores), kind='stable'):
-            best = int(np.argmax(np.where(taken, -1.0, iou[d])))
-            if not taken[best] and iou[d, best] >= iou_threshold:
-                taken[best] = True
-                matched[d] = 1
+    owners = assign_detections(det_boxes, det_scores, gt_boxes, iou_threshold)  # [G]
+    matched[owners[owners >= 0]] = 1
     if ignore_boxes is not None and len(ignore_boxes):
         ignored = iou_matrix(det_boxes, np.asarray(ignore_boxes, np.float64).reshape(-1, 4))
         matched[(matched == 0) & (ignored.max(axis=1) >= iou_threshold)] = -1

@@ -2,7 +2,7 @@
 
 from conftest import tiny_config
 import numpy as np
-from pedmtl_ros.baseline import assign_detections, DetectorBoxes, held_boxes, run_baseline
+from pedmtl_ros.baseline import DetectorBoxes, held_boxes, run_baseline
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import video_targets
@@ -51,20 +51,6 @@ def test_baseline_stops_after_patience_epochs_without_a_lower_validation_loss(tm
     assert len({line.split('val ')[1] for line in lines[:3]}) == 1
     with pytest.raises(ValueError, match='patience must be at least 1'):
         run_baseline(root, tmp_path / 'run', patience=0)
-
-
-def test_assign_detections_gives_each_box_its_best_free_detection_by_score():
-    gt = np.array([[0, 0, 10, 10], [20, 0, 30, 10], [50, 50, 60, 60]], dtype=float)
-    det = np.array([[1, 0, 11, 10],  # the first box's, IoU 0.82
-                    [0, 0, 10, 10],  # the first box's too, exact but scored lower
-                    [21, 0, 31, 10],  # the second box's
-                    [40, 40, 45, 45]])  # nobody's
-    scores = np.array([0.9, 0.5, 0.8, 0.99])
-    assert assign_detections(det, scores, gt).tolist() == [0, 2, -1]
-    # a box overlapped under the threshold stays unmatched
-    assert assign_detections(det[2:3], scores[2:3], gt, iou_threshold=0.9).tolist() == [-1] * 3
-    assert assign_detections(np.zeros((0, 4)), np.zeros(0), gt).tolist() == [-1] * 3
-    assert assign_detections(det, scores, np.zeros((0, 4))).tolist() == []
 
 
 def test_held_boxes_hold_the_last_detected_box_and_take_the_first_before_it():

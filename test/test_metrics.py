@@ -3,9 +3,9 @@
 import math
 
 import numpy as np
-from pedmtl_ros.metrics import (APTable, auc, average_precision, binary_metrics,
-                                bootstrap_ci, match_detections, match_in_height_range,
-                                paired_bootstrap, roc_curve)
+from pedmtl_ros.metrics import (APTable, assign_detections, auc, average_precision,
+                                binary_metrics, bootstrap_ci, match_detections,
+                                match_in_height_range, paired_bootstrap, roc_curve)
 import pytest
 
 
@@ -171,3 +171,17 @@ def test_paired_bootstrap_is_narrower_than_two_intervals_and_signs_the_differenc
         paired_bootstrap([1, 0], [0.5, 0.4], [0.5], [0, 1])
     with pytest.raises(ValueError, match='no windows'):
         paired_bootstrap([], [], [], [])
+
+
+def test_assign_detections_gives_each_box_its_best_free_detection_by_score():
+    gt = np.array([[0, 0, 10, 10], [20, 0, 30, 10], [50, 50, 60, 60]], dtype=float)
+    det = np.array([[1, 0, 11, 10],  # the first box's, IoU 0.82
+                    [0, 0, 10, 10],  # the first box's too, exact but scored lower
+                    [21, 0, 31, 10],  # the second box's
+                    [40, 40, 45, 45]])  # nobody's
+    scores = np.array([0.9, 0.5, 0.8, 0.99])
+    assert assign_detections(det, scores, gt).tolist() == [0, 2, -1]
+    # a box overlapped under the threshold stays unmatched
+    assert assign_detections(det[2:3], scores[2:3], gt, iou_threshold=0.9).tolist() == [-1] * 3
+    assert assign_detections(np.zeros((0, 4)), np.zeros(0), gt).tolist() == [-1] * 3
+    assert assign_detections(det, scores, np.zeros((0, 4))).tolist() == []
