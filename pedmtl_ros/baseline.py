@@ -123,7 +123,7 @@ class DetectorBoxes:
         self.found = {}
 
     @torch.no_grad()
-    def detections(self, dataset, set_id, video_id, frames):
+    def detections(self, dataset, set_id, video_id, frames, size):
         """
         Detect the pedestrians in frames of a video.
 
@@ -131,12 +131,12 @@ class DetectorBoxes:
         :param set_id: ``setXX``
         :param video_id: ``video_XXXX``
         :param frames: video frame numbers
-        :returns: per frame ``(boxes, scores)``: ``[K, 4]`` xyxy pixels of the annotations'
-            frame size and ``[K]``, the pedestrian detections after NMS
+        :param size: ``(height, width)`` of the annotations' frames, the boxes' pixels
+        :returns: per frame ``(boxes, scores)``: ``[K, 4]`` xyxy pixels and ``[K]``, the
+            pedestrian detections after NMS
         """
         cache = FrameCache(dataset, self.cache_dir, self.detector.input_size, self.fps)
-        targets = video_targets(dataset, set_id, video_id)
-        size, out = (targets.height, targets.width), []
+        out = []
         for start in range(0, len(frames), 8):
             chunk = frames[start:start + 8]
             images = np.stack([np.asarray(cache.frame(set_id, video_id, f)) for f in chunk])
@@ -155,8 +155,9 @@ class DetectorBoxes:
         # each frame's detections matched to its annotated pedestrians, kept by ped id
         targets = video_targets(dataset, set_id, video_id)
         scale = np.array([targets.width, targets.height] * 2)
-        for frame, (boxes, scores) in zip(frames, self.detections(dataset, set_id, video_id,
-                                                                  frames)):
+        found = self.detections(dataset, set_id, video_id, frames,
+                                (targets.height, targets.width))
+        for frame, (boxes, scores) in zip(frames, found):
             peds = np.asarray(targets.labels.get(frame, [])) == self.pedestrian_class
             gt = targets.boxes[frame][peds] * scale if peds.any() else np.zeros((0, 4))
             ids = [i for i, p in zip(targets.ped_ids.get(frame, []), peds) if p]
@@ -212,6 +213,19 @@ class DetectorBoxes:
             out.append((replace(track, boxes=new), keep, ends))
         counts['matched_share'] = counts['matched'] / max(counts['frames'], 1)
         return out, counts
+
+
+def describe_boxes(split, counts):
+    """
+    Say in one line what a detector gave a split's tracks.
+
+    :param split: the split's name
+    :param counts: :meth:`DetectorBoxes.tracks`' counts
+    :returns: the line
+    """
+    return (f'detector boxes, {split}: {counts["matched"]} of {counts["frames"]} track frames '
+            f'detected ({counts["matched_share"]:.1%}), {counts["undetected_tracks"]} tracks '
+            'never (annotated boxes kept)')
 
 
 def _windows(tracks, feats, seq_len):
@@ -297,9 +311,7 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
         for split in tracks:
             tracks[split], box_counts[split] = found.tracks(dataset, tracks[split], step,
                                                             progress)
-            log(f'detector boxes, {split}: {box_counts[split]["matched"]} of '
-                f'{box_counts[split]["frames"]} track frames detected, '
-                f'{box_counts[split]["undetected_tracks"]} tracks never')
+            log(describe_boxes(split, box_counts[split]))
     feats = _features(model, cache, dataset, [t for s in tracks.values() for t in s], size_of,
                       progress)
     train_rows = _windows(tracks['train'], feats, seq_len)
@@ -367,7 +379,7 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
     if found is not None:
         result['detector_boxes'] = {'checkpoint': found.checkpoint, 'match_iou': MATCH_IOU,
                                     'conf_threshold': found.conf_threshold,
-                                    'nms_threshold': found.nms_threshold, **box_counts}
+                                    'nms_threshold': found.nms_threshold, 'splits': box_counts}
     all_peds = result['rows'][ROWS[0][0]]
     result.update({k: all_peds[k] for k in ('accuracy', 'f1', 'auc', 'balanced_accuracy',
                                             'trivial_accuracy', 'trivial_f1')})

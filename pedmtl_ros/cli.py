@@ -424,7 +424,7 @@ def cmd_baseline(args):
     :param args: parsed arguments
     :returns: the exit code
     """
-    from pedmtl_ros.baseline import run_baseline
+    from pedmtl_ros.baseline import describe_boxes, run_baseline
     from pedmtl_ros.evaluate import format_result
     result = run_baseline(args.root, args.out, args.fps, width_divisor=args.vgg_divisor,
                           epochs=args.epochs, patience=args.patience or None, seed=args.seed,
@@ -434,11 +434,8 @@ def cmd_baseline(args):
     result.update({'checkpoint': str(Path(args.out) / 'baseline.safetensors'), 'split': 'test',
                    'tap_layer': '-', 'map50': {}})
     print(format_result(result).replace('tap conv -, ', ''))
-    for split, counts in result.get('detector_boxes', {}).items():
-        if isinstance(counts, dict):
-            print(f'detector boxes, {split}: {counts["matched"]} of {counts["frames"]} track '
-                  f'frames detected ({counts["matched_share"]:.1%}), '
-                  f'{counts["undetected_tracks"]} tracks never (annotated boxes kept)')
+    for split, counts in result.get('detector_boxes', {}).get('splits', {}).items():
+        print(describe_boxes(split, counts))
     return 0
 
 

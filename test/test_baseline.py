@@ -68,10 +68,11 @@ def test_detector_boxes_replace_the_tracks_boxes_where_detected(tmp_path, monkey
     dataset = pie.PieDataset(root)
     shift = np.array([0.5, 0.25, 0.5, 0.25])
 
-    def detections(self, dataset, set_id, video_id, frames):
+    def detections(self, dataset, set_id, video_id, frames, size):
         # every annotated pedestrian, moved 0.5 px right and 0.25 down, on even frames; none on
         # odd ones
         targets = video_targets(dataset, set_id, video_id)
+        assert size == (targets.height, targets.width)
         scale = np.array([targets.width, targets.height] * 2)
         out = []
         for frame in frames:
@@ -118,13 +119,13 @@ def test_baseline_on_detector_boxes_reports_what_the_detector_gave(tmp_path):
     assert found['checkpoint'] == str(checkpoint)
     dataset = pie.PieDataset(root)
     for split in ('train', 'val', 'test'):
-        counts = found[split]
+        counts = found['splits'][split]
         assert 0 <= counts['matched'] <= counts['frames'] and counts['frames'] > 0
         assert counts['matched_share'] == counts['matched'] / counts['frames']
     sampled = sum(len([f for f in t.frames.tolist() if f % 3 == 0])
                   for t in dataset.intention_tracks('test')
                   if len([f for f in t.frames.tolist() if f % 3 == 0]) >= 4)
-    assert found['test']['frames'] == sampled
+    assert found['splits']['test']['frames'] == sampled
     assert sum(line.startswith('detector boxes, ') for line in lines) == 2  # train and val
     assert result['rows']['all peds']['count'] > 0
 
