@@ -269,7 +269,7 @@ def cmd_train(args):
                          lstm_hidden=_widths(args.lstm_hidden), lstm_kernel=args.lstm_kernel,
                          lstm_input_kernel=args.lstm_input_kernel,
                          lstm_deep_input_kernel=args.lstm_deep_input_kernel,
-                         lstm_motion=args.lstm_motion,
+                         lstm_motion=args.lstm_motion, lstm_coords=args.lstm_coords,
                          keep_head=args.keep_head, fresh_head=args.fresh_head,
                          weight_decay=args.weight_decay,
                          flip_windows=args.flip_windows, window_stride=args.window_stride,
@@ -540,6 +540,10 @@ def build_parser():
     train.add_argument('--lstm-motion', action=argparse.BooleanOptionalAction,
                        help="a fresh ConvLSTM head whose first layer takes each tapped map's "
                             'change from the frame before beside it (--no-lstm-motion: the '
+                            "maps alone, the paper's; default: as --init)")
+    train.add_argument('--lstm-coords', action=argparse.BooleanOptionalAction,
+                       help="a fresh ConvLSTM head whose first layer takes each cell's column "
+                            'and row beside the tapped maps (CoordConv; --no-lstm-coords: the '
                             "maps alone, the paper's; default: as --init)")
     train.add_argument('--keep-head', action='store_true',
                        help="start a fresh head from --init's where the shapes allow (kernels "

@@ -97,6 +97,8 @@ class ModelConfig:
     :param lstm_motion: the first ConvLSTM layer takes each tapped map beside its change from
         the frame before (a departure from the paper, which gives it the maps alone;
         :class:`~pedmtl_ros.model.convlstm.ConvLSTMHead`)
+    :param lstm_coords: the first ConvLSTM layer takes two coordinate channels beside the
+        maps, each cell's column and row (a departure from the paper; CoordConv)
     :param num_intents: ``N_I`` (2: not crossing, crossing)
     :param intent_pool: the ConvLSTM runs on the tapped map average-pooled by this factor and
         its logits are repeated back over the detector grid (1: the paper; 2 runs a stride-16
@@ -119,6 +121,7 @@ class ModelConfig:
     lstm_input_kernel: int = 0
     lstm_deep_input_kernel: int = 0
     lstm_motion: bool = False
+    lstm_coords: bool = False
     num_intents: int = 2
     intent_pool: int = 1
     anchor_assignment: str = 'best'
@@ -132,8 +135,9 @@ class ModelConfig:
         """
         object.__setattr__(self, 'class_names', tuple(self.class_names))
         object.__setattr__(self, 'lstm_hidden', tuple(int(h) for h in self.lstm_hidden))
-        if not isinstance(self.lstm_motion, bool):
-            raise ValueError(f'lstm_motion must be true or false, got {self.lstm_motion!r}')
+        for key in ('lstm_motion', 'lstm_coords'):
+            if not isinstance(getattr(self, key), bool):
+                raise ValueError(f'{key} must be true or false, got {getattr(self, key)!r}')
         if 'pedestrian' not in self.class_names:
             raise ValueError(f'class_names {self.class_names} must include "pedestrian"')
         if self.seq_len < 1 or self.tap_layer < 1 or self.num_intents != 2:

@@ -79,6 +79,8 @@ class TrainConfig:
         (``None``: as ``lstm_hidden``; 0: ``lstm_kernel``)
     :param lstm_motion: whether a fresh head's first layer takes each tapped map's change
         from the frame before beside it (``None``: as ``lstm_hidden``)
+    :param lstm_coords: whether a fresh head's first layer takes each cell's column and row
+        beside the tapped maps (``None``: as ``lstm_hidden``)
     :param keep_head: a fresh head, made because a head setting differs from the init
         checkpoint's, starts from that checkpoint's head where the shapes allow
         (:func:`~pedmtl_ros.model.convlstm.transfer_head`) instead of at random
@@ -128,6 +130,7 @@ class TrainConfig:
     lstm_input_kernel: int = None
     lstm_deep_input_kernel: int = None
     lstm_motion: bool = None
+    lstm_coords: bool = None
     keep_head: bool = False
     fresh_head: bool = False
     intent_pool: int = None
@@ -419,7 +422,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     start_epoch, rows, best = 0, [], math.inf
     head = {key: getattr(config, key)
             for key in ('tap_layer', 'lstm_hidden', 'lstm_kernel', 'lstm_input_kernel',
-                        'lstm_deep_input_kernel', 'lstm_motion', 'intent_pool')
+                        'lstm_deep_input_kernel', 'lstm_motion', 'lstm_coords',
+                        'intent_pool')
             if getattr(config, key) is not None}
     if resume and head_from:
         raise ValueError('head_from starts a run; a resumed run has its head already')

@@ -29,6 +29,7 @@ def test_model_config_is_frozen():
     ({'lstm_deep_input_kernel': -3}, 'lstm_deep_input_kernel'),
     ({'anchor_assignment': 'nearest'}, 'anchor_assignment'),
     ({'lstm_motion': 1}, 'lstm_motion'), ({'lstm_motion': 'yes'}, 'lstm_motion'),
+    ({'lstm_coords': 0}, 'lstm_coords'),
 ])
 def test_model_config_rejects_bad_values(change, message):
     with pytest.raises(ValueError, match=message):
@@ -79,6 +80,16 @@ def test_model_config_from_json_without_lstm_motion_means_the_maps_alone():
     assert 'lstm_motion' not in text
     config = ModelConfig.from_json(text)
     assert config.lstm_motion is False and not MultitaskNet(config).intent.motion
+
+
+def test_model_config_from_json_without_lstm_coords_means_no_coordinates():
+    text = tiny_config(lstm_coords=True).to_json()
+    assert ModelConfig.from_json(text).lstm_coords is True
+    assert MultitaskNet(ModelConfig.from_json(text)).intent.coords
+    text = text.replace('"lstm_coords": true, ', '')
+    assert 'lstm_coords' not in text
+    config = ModelConfig.from_json(text)
+    assert config.lstm_coords is False and not MultitaskNet(config).intent.coords
 
 
 def test_model_config_from_json_rejects_unknown_keys():

@@ -105,6 +105,52 @@ def test_convlstm_head_without_motion_ignores_the_frame_before():
     torch.testing.assert_close(head(seq, torch.randn(1, 6, 3, 4)), head(seq))
 
 
+def test_convlstm_head_coords_start_as_the_plain_head_and_draw_nothing_more():
+    torch.manual_seed(0)
+    plain = ConvLSTMHead(6, hidden=(4, 3), kernel=3, input_kernel=1)
+    after_plain = torch.rand(1)
+    torch.manual_seed(0)
+    head = ConvLSTMHead(6, hidden=(4, 3), kernel=3, input_kernel=1, coords=True)
+    assert torch.equal(torch.rand(1), after_plain)  # the same random stream after it
+    mine, theirs = head.state_dict(), plain.state_dict()
+    assert set(mine) - set(theirs) == {'cells.0.coord_conv.weight'}
+    assert not mine['cells.0.coord_conv.weight'].any()
+    seq = torch.randn(2, 4, 6, 3, 5)
+    for key, value in theirs.items():
+        assert torch.equal(mine[key], value), key
+    torch.testing.assert_close(head(seq), plain(seq), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize('pool,kernel', [(1, 1), (1, 3), (2, 3)])
+def test_convlstm_head_coords_equal_one_convolution_over_maps_and_coordinates(pool, kernel):
+    torch.manual_seed(0)
+    head = ConvLSTMHead(6, hidden=(4,), kernel=3, pool=pool, input_kernel=kernel, coords=True)
+    with torch.no_grad():
+        head.cells[0].coord_conv.weight.normal_()
+    x = torch.randn(2, 6, 4, 6)
+    pooled = torch.nn.functional.avg_pool2d(x, pool)  # [2, 6, 4 / pool, 6 / pool]
+    h, w = pooled.shape[-2:]
+    # the cells' centres by hand: column j at (2j + 1) / W - 1, row i at (2i + 1) / H - 1
+    column = torch.tensor([(2 * j + 1) / w - 1 for j in range(w)]).expand(h, w)
+    row = torch.tensor([(2 * i + 1) / h - 1 for i in range(h)])[:, None].expand(h, w)
+    grid = torch.stack([column, row]).expand(2, 2, h, w)
+    assert grid[0, 0, 0, 0] == pytest.approx(-1 + 1 / w) and grid[0, 1, -1, 0] > 0
+    cell = head.cells[0]
+    weight = torch.cat([cell.input_conv.weight, cell.coord_conv.weight], 1)  # [16, 8, k, k]
+    want = torch.nn.functional.conv2d(torch.cat([pooled, grid], 1), weight,
+                                      cell.input_conv.bias, padding=kernel // 2)
+    torch.testing.assert_close(head.input_gates(x), want)
+    assert head.coordinate_gates((h, w)).shape == (1, 16, h, w)
+    # the coordinates tell the cells apart where the maps do not
+    flat = head.input_gates(torch.zeros(1, 6, 4, 6))
+    assert not torch.allclose(flat[..., 0], flat[..., -1])
+
+
+def test_convlstm_head_without_coords_has_no_coordinate_gates():
+    with pytest.raises(ValueError, match='no coordinates'):
+        _head().coordinate_gates((3, 4))
+
+
 def test_convlstm_head_pool_runs_on_pooled_map_and_repeats_logits():
     torch.manual_seed(3)
     pooled = ConvLSTMHead(6, hidden=(4, 3), kernel=3, pool=2).eval()
@@ -123,10 +169,14 @@ def test_convlstm_head_pool_runs_on_pooled_map_and_repeats_logits():
 @pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason='needs oneDNN')
 @pytest.mark.parametrize('fold', [False, True])
 @pytest.mark.parametrize('pool', [1, 2])
-@pytest.mark.parametrize('motion', [False, True])
-def test_convlstm_head_packed_convolutions_keep_the_logits(pool, fold, motion):
+@pytest.mark.parametrize('motion,coords', [(False, False), (True, False), (False, True)])
+def test_convlstm_head_packed_convolutions_keep_the_logits(pool, fold, motion, coords):
     from pedmtl_ros.model.onednn import PackedConv2d
-    head = ConvLSTMHead(6, hidden=(4, 5, 3), kernel=3, pool=pool, motion=motion).eval()
+    head = ConvLSTMHead(6, hidden=(4, 5, 3), kernel=3, pool=pool, motion=motion,
+                        coords=coords).eval()
+    if coords:  # trained coordinate weights (they start at zero)
+        with torch.no_grad():
+            head.cells[0].coord_conv.weight.normal_()
     seq, before = torch.randn(1, 4, 6, 6, 8), torch.randn(1, 6, 6, 8)
     with torch.inference_mode():
         want = head(seq, before)

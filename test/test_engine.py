@@ -222,6 +222,9 @@ def _variant(tiny_model, overrides):
     torch.manual_seed(0)
     model = MultitaskNet(tiny_config(**overrides))
     randomize_bn(model)
+    if model.intent.coords:  # trained coordinate weights (a fresh head's are zero)
+        with torch.no_grad():
+            model.intent.cells[0].coord_conv.weight.normal_()
     return model.eval()
 
 
@@ -399,7 +402,8 @@ def test_engine_motion_head_takes_each_change_from_the_frame_before(tiny_model, 
                                              ({'lstm_input_kernel': 1}, None),
                                              ({'lstm_input_kernel': 1,
                                                'lstm_deep_input_kernel': 1}, None),
-                                             ({'lstm_motion': True}, None)])
+                                             ({'lstm_motion': True}, None),
+                                             ({'lstm_coords': True}, None)])
 def test_engine_optimized_path_equals_reference(tiny_model, overrides, batch, monkeypatch):
     import pedmtl_ros.engine as engine_module
     if batch is not None:  # the windows under way in batches of 2 (of 2 and 1 for T = 4)
@@ -434,8 +438,10 @@ def test_engine_optimized_path_equals_reference(tiny_model, overrides, batch, mo
     assert fast.ring.data.shape[1] == cells[0].input_conv.out_channels
     # the detector in NHWC and the ConvLSTM cells, their convolutions packed for oneDNN where
     # it is there; the ConvLSTM, whose gates are channel slices, in NCHW
-    convs = {part: [m.weight for m in getattr(fast.model, part).modules()
-                    if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1)]
+    # (a head's coordinate convolution stays plain: it runs on a 2-channel map)
+    convs = {part: [m.weight for name, m in getattr(fast.model, part).named_modules()
+                    if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1)
+                    and not name.endswith('coord_conv')]
              for part in ('detector', 'intent')}
     if torch.backends.mkldnn.is_available():
         assert fast.packed_layers == len(fast.detector.net.conv_layers)
@@ -536,7 +542,8 @@ def test_check_precision_warns_where_bfloat16_is_emulated(monkeypatch, recwarn):
 @pytest.mark.parametrize('overrides,batch', [({}, None), ({}, 2),
                                              ({'lstm_input_kernel': 1,
                                                'lstm_deep_input_kernel': 1}, None),
-                                             ({'lstm_motion': True}, 2)])
+                                             ({'lstm_motion': True}, 2),
+                                             ({'lstm_coords': True}, None)])
 def test_engine_lookahead_equals_the_whole_window_and_survives_reset(tiny_model, overrides, batch,
                                                                      background_steps,
                                                                      monkeypatch):

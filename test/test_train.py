@@ -213,6 +213,18 @@ def test_train_lstm_motion_learns_and_is_recorded(tiny_set, tmp_path, mode):
     assert history[-1]['train_loss'] < history[0]['train_loss']
 
 
+def test_train_lstm_coords_learns_their_weights_and_is_recorded(tiny_set, tmp_path):
+    _, last, logs = _run(tiny_set, tmp_path, 'coords', mode='auxiliary', lstm_coords=True,
+                         epochs=3)
+    model = last['model']
+    assert model.config.lstm_coords and model.intent.coords
+    assert 'head: fresh' in logs
+    # they start at zero: trained, they are not
+    assert model.intent.cells[0].coord_conv.weight.abs().sum() > 0
+    history = last['extra']['history']
+    assert history[-1]['train_loss'] < history[0]['train_loss']
+
+
 def test_clip_frames_put_the_frame_before_first_with_motion():
     assert clip_frames(20, 2, 3, motion=False) == [16, 18, 20]
     assert clip_frames(20, 2, 3, motion=True) == [14, 16, 18, 20]

@@ -13,6 +13,13 @@ With ``motion`` the first layer's input convolution takes each tapped map beside
 from the frame before, ``[x_t, x_t - x_{t-1}]`` (a departure from the paper, which gives the
 ConvLSTM the maps alone). The frame before a window's first is the stream's frame before it;
 where there is none (a video's or a stream's first frame) the change is zero.
+
+With ``coords`` the first layer's input convolution also sees two coordinate channels, each
+cell's column and row scaled to ``(-1, 1)`` (CoordConv, Liu et al. 2018; a departure from the
+paper). The ConvLSTM applies the same weights at every cell, so without them a cell's gates
+know where in the frame it is only through what the tapped maps encode. The coordinates are
+the same for every frame, so their share of the projection is one constant map, added to
+each frame's (``ConvLSTMCell.coord_conv``).
 """
 
 from pedmtl_ros.model.onednn import can_pack, PackedConv2d
@@ -24,7 +31,7 @@ from torch.nn import functional
 class ConvLSTMCell(nn.Module):
     """One ConvLSTM layer (Shi et al. 2015) with gates ordered input, forget, output, cell."""
 
-    def __init__(self, in_channels, hidden, kernel, input_kernel=None):
+    def __init__(self, in_channels, hidden, kernel, input_kernel=None, coord_channels=0):
         """
         Create the input and hidden convolutions.
 
@@ -33,6 +40,10 @@ class ConvLSTMCell(nn.Module):
         :param kernel: odd kernel size of the hidden convolution, and of the input one unless
             ``input_kernel`` is given
         :param input_kernel: odd kernel size of the input convolution (``None``: ``kernel``)
+        :param coord_channels: constant channels beside the input (0: none), whose share of
+            the input projection ``coord_conv`` holds: the input convolution's weights for
+            them, kept apart. It starts at zero, so that a fresh cell starts as one without
+            them and draws nothing more from the random stream
         :raises ValueError: for an even kernel
         """
         super().__init__()
@@ -44,6 +55,13 @@ class ConvLSTMCell(nn.Module):
                                     padding=input_kernel // 2)
         self.hidden_conv = nn.Conv2d(hidden, 4 * hidden, kernel, padding=kernel // 2,
                                      bias=False)
+        self.coord_conv = None
+        if coord_channels:
+            # skip_init: made without its random initialisation, which would draw
+            self.coord_conv = nn.utils.skip_init(nn.Conv2d, coord_channels, 4 * hidden,
+                                                 input_kernel, padding=input_kernel // 2,
+                                                 bias=False)
+            nn.init.zeros_(self.coord_conv.weight)
         self.tanh_folded = False  # fold_tanh() sets it, for inference
 
     def fold_tanh(self):
@@ -64,7 +82,8 @@ class ConvLSTMCell(nn.Module):
         """
         if self.tanh_folded:
             raise ValueError('this ConvLSTM cell has its tanh folded already')
-        convs = (self.input_conv, self.hidden_conv)
+        convs = tuple(conv for conv in (self.input_conv, self.hidden_conv, self.coord_conv)
+                      if conv is not None)
         if not all(isinstance(conv, nn.Conv2d) for conv in convs):
             raise ValueError('fold_tanh needs the plain convolutions: fold before packing')
         g = slice(3 * self.hidden, 4 * self.hidden)
@@ -127,7 +146,7 @@ class ConvLSTMHead(nn.Module):
 
     def __init__(self, in_channels, hidden=(64, 64, 64), kernel=3, num_anchors=5,
                  num_intents=2, pool=1, input_kernel=None, deep_input_kernel=None,
-                 motion=False):
+                 motion=False, coords=False):
         """
         Create the layers.
 
@@ -143,6 +162,8 @@ class ConvLSTMHead(nn.Module):
             which a frame's own step runs after its trunk (``None``: ``kernel``)
         :param motion: the first layer takes each map's change from the frame before beside
             it, twice the input channels
+        :param coords: the first layer takes two coordinate channels beside the maps, each
+            cell's column and row in ``(-1, 1)``; their weights start at zero
         :raises ValueError: for an empty ``hidden``, a ``pool`` below 1 or an even kernel
         """
         super().__init__()
@@ -152,10 +173,12 @@ class ConvLSTMHead(nn.Module):
             raise ValueError(f'ConvLSTMHead pool must be >= 1, got {pool}')
         self.pool = int(pool)
         self.motion = bool(motion)
+        self.coords = bool(coords)
         channels = (in_channels * (2 if self.motion else 1),) + tuple(hidden)
         self.cells = nn.ModuleList(
             ConvLSTMCell(channels[i], channels[i + 1], kernel,
-                         input_kernel if i == 0 else deep_input_kernel)
+                         input_kernel if i == 0 else deep_input_kernel,
+                         2 if self.coords and i == 0 else 0)
             for i in range(len(hidden)))
         self.num_anchors = num_anchors
         self.num_intents = num_intents
@@ -177,7 +200,31 @@ class ConvLSTMHead(nn.Module):
         if self.motion:
             change = torch.zeros_like(features) if previous is None else features - previous
             features = torch.cat([features, change], 1)  # [N, 2 * C_tap, H / pool, W / pool]
-        return self.cells[0].input_conv(features)
+        gates = self.cells[0].input_conv(features)  # [N, 4 * hidden[0], H / pool, W / pool]
+        if self.coords:
+            gates = gates + self.coordinate_gates(gates.shape[-2:], gates.device)
+        return gates
+
+    def coordinate_gates(self, size, device=None):
+        """
+        Give the coordinates' share of the first layer's input projection.
+
+        :param size: ``(H', W')`` of the projection, the pooled map's
+        :param device: where the map goes (``None``: the weights')
+        :returns: ``[1, 4 * hidden[0], H', W']``, the same for every frame
+        :raises ValueError: for a head without ``coords``
+        """
+        conv = self.cells[0].coord_conv
+        if conv is None:
+            raise ValueError('this ConvLSTM head takes no coordinates (coords=False)')
+        height, width = size
+        device = conv.weight.device if device is None else device
+        # cell centres: column j at (2j + 1) / W - 1, row i at (2i + 1) / H - 1
+        rows = torch.arange(height, device=device, dtype=conv.weight.dtype) * 2 + 1
+        columns = torch.arange(width, device=device, dtype=conv.weight.dtype) * 2 + 1
+        grid = torch.stack([(columns / width - 1).expand(height, width),
+                            (rows / height - 1)[:, None].expand(height, width)])  # [2, H', W']
+        return conv(grid[None])
 
     def forward_gates(self, gates):
         """

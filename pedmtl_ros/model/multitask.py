@@ -42,7 +42,7 @@ class MultitaskNet(nn.Module):
                                    config.num_intents, config.intent_pool,
                                    config.lstm_input_kernel or None,
                                    config.lstm_deep_input_kernel or None,
-                                   config.lstm_motion)
+                                   config.lstm_motion, config.lstm_coords)
 
     def freeze_detector(self):
         """Freeze the primary network for auxiliary training (batch-norm statistics too)."""
