@@ -24,7 +24,7 @@ from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import frame_step, FrameCache, split_videos, video_targets
 from pedmtl_ros.engine import prepare_detector
 from pedmtl_ros.evaluate import ROWS
-from pedmtl_ros.inference import detections_from_raw
+from pedmtl_ros.inference import detections_from_raw, run_frames
 from pedmtl_ros.metrics import assign_detections, binary_metrics
 from pedmtl_ros.model.sequential import crop_pedestrian, SequentialIntent
 from pedmtl_ros.progress import Progress
@@ -140,10 +140,7 @@ class DetectorBoxes:
         for start in range(0, len(frames), 8):
             chunk = frames[start:start + 8]
             images = np.stack([np.asarray(cache.frame(set_id, video_id, f)) for f in chunk])
-            # [B, H, W, 3] -> [B, 3, H, W]
-            x = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
-            _, trunk_cache = self.fast.trunk(x.contiguous(memory_format=torch.channels_last))
-            raw = self.fast.rest(trunk_cache)  # [B, A * (5 + C), H, W]
+            _, raw = run_frames(self.fast, images, dtype=torch.float32)  # [B, A*(5+C), H, W]
             for b in range(len(chunk)):
                 found = detections_from_raw(raw[b:b + 1], self.detector, size,
                                             self.conf_threshold, self.nms_threshold)

@@ -24,7 +24,7 @@ from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import (frame_before, frame_step, FrameCache, split_videos,
                                     video_targets, window_samples)
 from pedmtl_ros.errors import InputError
-from pedmtl_ros.inference import detections_from_raw
+from pedmtl_ros.inference import detections_from_raw, run_frames
 from pedmtl_ros.metrics import (APTable, average_precision, binary_metrics,
                                 match_detections, roc_curve)
 from pedmtl_ros.model.box_coding import encode_targets
@@ -129,15 +129,11 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
         frames = cache.frames(video.set_id, video.video_id)
         taps = []
         for start in range(0, len(frames), batch):
-            chunk = torch.from_numpy(np.array(frames[start:start + batch]))
-            # [B, H, W, 3] -> [B, 3, H, W]
-            x = chunk.permute(0, 3, 1, 2).float().div_(255.0).to(device)
-            if dtype != torch.float32:
-                x = x.contiguous(memory_format=torch.channels_last).to(dtype)
-            tap, trunk_cache = detector.trunk(x)
-            raw = detector.rest(trunk_cache)
+            chunk = frames[start:start + batch]
+            tap, raw = run_frames(detector, chunk, device,
+                                  None if dtype == torch.float32 else dtype)
             taps.append(tap.float().cpu())  # the ConvLSTM is float32
-            for b in range(x.shape[0]):
+            for b in range(len(chunk)):
                 frame = (start + b) * step
                 gt = video.boxes.get(frame)
                 if gt is None:
@@ -161,7 +157,7 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
                     if c == ped_class:
                         ped_table.add(boxes, scores, truth, gt_px[of_class & hidden])
             if bar:
-                bar.update(x.shape[0])
+                bar.update(len(chunk))
         taps = torch.cat(taps)
         wanted = sorted(f for v, f in ends if v == vi)
         for start in range(0, len(wanted), batch):

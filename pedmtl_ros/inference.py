@@ -39,6 +39,30 @@ def preprocess(image, input_size, device='cpu'):
     return tensor.permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
 
 
+def run_frames(detector, frames, device='cpu', dtype=None):
+    """
+    Run a detector's trunk and rest on a batch of network-sized frames.
+
+    :param detector: the :class:`~pedmtl_ros.model.yolov2.YOLOv2`, as it is or prepared as
+        the optimized engine runs it (:func:`~pedmtl_ros.engine.prepare_detector`)
+    :param frames: ``[B, H_in, W_in, 3]`` uint8 RGB at the network input size (a frame
+        cache's rows)
+    :param device: where the detector is
+    :param dtype: a prepared detector's dtype, whose input goes channels-last in it
+        (``None``: the detector as it is, float32 NCHW)
+    :returns: ``(tap, raw)``: the tapped maps ``[B, C_tap, H, W]`` and the region output
+        ``[B, A * (5 + C), H, W]``, in the detector's dtype
+    """
+    # a copy only where torch cannot take the array as it is (a read-only memory map)
+    x = torch.from_numpy(np.require(frames, requirements=['C', 'W'])).to(device)
+    # [B, H, W, 3] -> [B, 3, H, W]
+    x = x.permute(0, 3, 1, 2).float().div_(255.0)
+    if dtype is not None:
+        x = x.contiguous(memory_format=torch.channels_last).to(dtype)
+    tap, cache = detector.trunk(x)
+    return tap, detector.rest(cache)
+
+
 def detections_from_raw(raw, detector, image_size, conf_threshold, nms_threshold,
                         max_detections=300):
     """

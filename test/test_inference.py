@@ -2,7 +2,7 @@
 
 import numpy as np
 from pedmtl_ros.data.image import resize_frame
-from pedmtl_ros.inference import detect, preprocess, resolve_device
+from pedmtl_ros.inference import detect, preprocess, resolve_device, run_frames
 import pytest
 import torch
 
@@ -47,3 +47,24 @@ def test_detect_scales_boxes_to_source(tiny_model):
     assert a.boxes.shape == (480, 4)
     torch.testing.assert_close(b.scores, a.scores)
     torch.testing.assert_close(b.boxes, 2 * a.boxes)
+
+
+@pytest.mark.parametrize('prepared', [False, True])
+def test_run_frames_equals_the_detector_on_each_preprocessed_frame(tiny_model, prepared):
+    import copy
+    from pedmtl_ros.engine import prepare_detector
+    detector = tiny_model.detector
+    height, width = detector.input_size
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (3, height, width, 3), dtype=np.uint8)
+    frames.flags.writeable = False  # as a frame cache's memory map gives them
+    fast = copy.deepcopy(detector)
+    if prepared:  # folded and channels-last, as the optimized engine runs it
+        prepare_detector(fast, torch.float32, (3, 3, height, width), 'cpu')
+    with torch.no_grad():
+        tap, raw = run_frames(fast, frames, dtype=torch.float32 if prepared else None)
+        for b, frame in enumerate(frames):
+            want_tap, cache = detector.trunk(preprocess(frame, (height, width)))
+            want_raw = detector.rest(cache)
+            torch.testing.assert_close(tap[b:b + 1], want_tap, atol=1e-4, rtol=1e-4)
+            torch.testing.assert_close(raw[b:b + 1], want_raw, atol=1e-4, rtol=1e-4)
