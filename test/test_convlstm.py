@@ -146,6 +146,37 @@ def test_convlstm_head_coords_equal_one_convolution_over_maps_and_coordinates(po
     assert not torch.allclose(flat[..., 0], flat[..., -1])
 
 
+def test_convlstm_head_coords_share_is_kept_where_nothing_trains_until_the_weights_change(
+        monkeypatch):
+    torch.manual_seed(0)
+    head = ConvLSTMHead(6, hidden=(4,), kernel=3, input_kernel=1, coords=True)
+    made = []
+    original = head.coordinate_gates
+    monkeypatch.setattr(head, 'coordinate_gates', lambda *a: made.append(a) or original(*a))
+    x = torch.randn(1, 6, 3, 5)
+    plain = head.cells[0].input_conv(x)
+    # training: made anew each call, and the coordinates' weights take gradients
+    head.input_gates(x).sum().backward()
+    head.input_gates(x)
+    assert len(made) == 2 and head.cells[0].coord_conv.weight.grad.abs().sum() > 0
+    with torch.inference_mode():
+        with torch.no_grad():
+            head.cells[0].coord_conv.weight.normal_()
+        nhwc = x.contiguous(memory_format=torch.channels_last)
+        got = [head.input_gates(x), head.input_gates(x), head.input_gates(nhwc),
+               head.input_gates(nhwc)]
+        assert len(made) == 4  # once for each layout of the gates, then kept
+        assert got[3].is_contiguous(memory_format=torch.channels_last)
+        want = plain + original((3, 5))
+        for gates in got:
+            torch.testing.assert_close(gates, want)
+        head.cells[0].coord_conv.weight.mul_(2.0)  # changed in place, as fold_tanh does
+        torch.testing.assert_close(head.input_gates(x), plain + original((3, 5)))
+        assert len(made) == 5
+        head.input_gates(torch.randn(1, 6, 4, 5))  # another map size
+        assert len(made) == 6
+
+
 def test_convlstm_head_without_coords_has_no_coordinate_gates():
     with pytest.raises(ValueError, match='no coordinates'):
         _head().coordinate_gates((3, 4))

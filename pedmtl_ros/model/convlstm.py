@@ -183,6 +183,7 @@ class ConvLSTMHead(nn.Module):
         self.num_anchors = num_anchors
         self.num_intents = num_intents
         self.out = nn.Conv2d(hidden[-1], num_anchors * num_intents, 1)
+        self._coordinate_cache = None  # (weight, key, map): _coordinates_like's
 
     def input_gates(self, features, previous=None):
         """
@@ -202,8 +203,26 @@ class ConvLSTMHead(nn.Module):
             features = torch.cat([features, change], 1)  # [N, 2 * C_tap, H / pool, W / pool]
         gates = self.cells[0].input_conv(features)  # [N, 4 * hidden[0], H / pool, W / pool]
         if self.coords:
-            gates = gates + self.coordinate_gates(gates.shape[-2:], gates.device)
+            gates = gates + self._coordinates_like(gates)
         return gates
+
+    def _coordinates_like(self, gates):
+        # the coordinates' share for gates [N, 4 * hidden[0], H', W']: where nothing records
+        # gradients it is kept, laid out as the gates are (per frame on the engine's latency
+        # path, making it and a mixed-layout add took 0.2 ms), until the weights change
+        weight = self.cells[0].coord_conv.weight
+        if torch.is_grad_enabled() and weight.requires_grad:
+            return self.coordinate_gates(gates.shape[-2:], gates.device)
+        layout = torch.channels_last if not gates.is_contiguous() and \
+            gates.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
+        key = (tuple(gates.shape[-2:]), gates.device, gates.dtype, layout, weight._version,
+               torch.is_inference_mode_enabled())
+        kept = self._coordinate_cache
+        if kept is None or kept[0] is not weight or kept[1] != key:
+            share = self.coordinate_gates(gates.shape[-2:], gates.device)
+            kept = (weight, key, share.to(gates.dtype).contiguous(memory_format=layout))
+            self._coordinate_cache = kept
+        return kept[2]
 
     def coordinate_gates(self, size, device=None):
         """
