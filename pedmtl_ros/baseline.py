@@ -33,6 +33,11 @@ import torch
 
 BOX_SOURCES = ('truth', 'detector', 'tracked')  # where the baseline's boxes come from
 MATCH_IOU = 0.5  # the IoU a detection needs to stand for an annotated pedestrian (VOC's)
+# epochs without a lower validation loss before the baseline stops, per box source (None:
+# never): 10 converges on the annotations' boxes; on a detector's, the validation loss jumps
+# between epochs while it falls, and 10 stopped seed 1 at epoch 31 (test AUC 0.716) where all
+# 60 epochs gave 0.845 (RESULTS.md, session 33)
+DEFAULT_PATIENCE = {'truth': 10, 'detector': None, 'tracked': None}
 
 
 def _tracks(dataset, split, step, seq_len, min_height=0.0):
@@ -210,6 +215,19 @@ class DetectorBoxes:
             out.append((replace(track, boxes=new), keep, ends))
         counts['matched_share'] = counts['matched'] / max(counts['frames'], 1)
         return out, counts
+
+
+def default_patience(boxes):
+    """
+    Give the early-stopping patience a box source trains with unless told.
+
+    :param boxes: ``truth``, ``detector`` or ``tracked``
+    :returns: epochs without a lower validation loss before stopping, or ``None`` (never)
+    :raises ValueError: for an unknown box source
+    """
+    if boxes not in DEFAULT_PATIENCE:
+        raise ValueError(f'boxes must be one of {BOX_SOURCES}, got {boxes!r}')
+    return DEFAULT_PATIENCE[boxes]
 
 
 def describe_boxes(split, counts):

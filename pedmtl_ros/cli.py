@@ -424,10 +424,11 @@ def cmd_baseline(args):
     :param args: parsed arguments
     :returns: the exit code
     """
-    from pedmtl_ros.baseline import describe_boxes, run_baseline
+    from pedmtl_ros.baseline import default_patience, describe_boxes, run_baseline
     from pedmtl_ros.evaluate import format_result
+    patience = default_patience(args.boxes) if args.patience is None else args.patience or None
     result = run_baseline(args.root, args.out, args.fps, width_divisor=args.vgg_divisor,
-                          epochs=args.epochs, patience=args.patience or None, seed=args.seed,
+                          epochs=args.epochs, patience=patience, seed=args.seed,
                           cache_dir=args.cache,
                           vgg_weights=args.vgg_weights, test_root=args.test_root,
                           boxes=args.boxes, detector=args.detector)
@@ -657,9 +658,10 @@ def build_parser():
     baseline.add_argument('--vgg-weights', help='safetensors VGG16 trunk weights (default: '
                                                 'random, as no ImageNet weights ship)')
     baseline.add_argument('--epochs', type=int, default=60, help='the most epochs (60)')
-    baseline.add_argument('--patience', type=int, default=10,
+    baseline.add_argument('--patience', type=int,
                           help='stop after this many epochs without a lower validation loss '
-                               '(10; 0: never)')
+                               '(0: never; default 10 with --boxes truth, never with detector '
+                               'or tracked)')
     baseline.add_argument('--test-root', help='evaluate on the test split of this dataset')
     baseline.add_argument('--boxes', choices=('truth', 'detector', 'tracked'), default='truth',
                           help="the pedestrians' boxes: the annotations' (truth), or a "

@@ -2,7 +2,8 @@
 
 from conftest import tiny_config
 import numpy as np
-from pedmtl_ros.baseline import DetectorBoxes, held_boxes, run_baseline
+from pedmtl_ros.baseline import (default_patience, DetectorBoxes, held_boxes,
+                                 run_baseline)
 from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import video_targets
@@ -51,6 +52,13 @@ def test_baseline_stops_after_patience_epochs_without_a_lower_validation_loss(tm
     assert len({line.split('val ')[1] for line in lines[:3]}) == 1
     with pytest.raises(ValueError, match='patience must be at least 1'):
         run_baseline(root, tmp_path / 'run', patience=0)
+
+
+def test_default_patience_stops_only_on_the_annotations_boxes():
+    assert default_patience('truth') == 10
+    assert default_patience('detector') is None and default_patience('tracked') is None
+    with pytest.raises(ValueError, match="boxes must be one of .* got 'oracle'"):
+        default_patience('oracle')
 
 
 def test_held_boxes_hold_the_last_detected_box_and_take_the_first_before_it():

@@ -151,3 +151,21 @@ def test_anchors_fits_the_train_split(capsys, tmp_path):
     assert 'share their cell and anchor on its 11x20 grid' in out
     code, _, err = _run(capsys, 'anchors', tmp_path / 'mini', '--split', 'val')
     assert code == 2 and 'no val boxes' in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize('argv, patience', [
+    ((), 10), (('--boxes', 'detector'), None), (('--boxes', 'tracked'), None),
+    (('--boxes', 'detector', '--patience', '4'), 4), (('--patience', '0'), None)])
+def test_baseline_patience_follows_the_box_source(capsys, tmp_path, monkeypatch, argv,
+                                                  patience):
+    import pedmtl_ros.baseline as baseline
+    seen = {}
+
+    def fake_run(*args, **kwargs):
+        seen.update(kwargs)
+        raise ValueError('stopped before training')
+
+    monkeypatch.setattr(baseline, 'run_baseline', fake_run)
+    code, _, err = _run(capsys, 'baseline', tmp_path, *argv)
+    assert code == 2 and 'stopped before training' in err
+    assert seen['patience'] == patience
