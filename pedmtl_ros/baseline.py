@@ -281,7 +281,7 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
     :param log: where progress lines go
     :param test_root: evaluate on this dataset's test split instead of ``root``'s
     :param patience: stop after this many epochs without a lower validation loss (``None``:
-        never)
+        never; ``pedmtl baseline`` gives :func:`default_patience` of ``boxes`` unless told)
     :param boxes: ``truth`` (the annotations'), ``detector`` (:class:`DetectorBoxes`, missed
         frames held) or ``tracked`` (missed frames coasted), for training and test alike
     :param detector: the checkpoint whose detector gives the boxes (``None``: the shipped
