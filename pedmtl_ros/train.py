@@ -530,14 +530,22 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         trunk = copy.deepcopy(model.detector).eval()
         prepare_detector(trunk, torch.float32, (16, 3) + tuple(trunk.input_size), device)
         bar = Progress('tapping frozen trunk', len(needed)) if rank == 0 else None
+        # every tap lives in one float16 tensor [len(needed), C_tap, H, W], made at the first
+        # batch: kept one batch at a time, they left the heap fragmented between the trunk's
+        # freed activations, and 216 videos' 7.7 GB of taps took 24 GB
+        store = None
         with torch.no_grad():
             for i in range(0, len(needed), 16):
                 chunk = needed[i:i + 16]
                 x = torch.stack([_image(cache, videos[split][v], f, flip, 1.0)
                                  for split, v, f, flip in chunk]).to(device)
                 tap, _ = trunk.trunk(x.contiguous(memory_format=torch.channels_last))
-                for key, t in zip(chunk, tap.half().cpu().contiguous()):
-                    taps[key] = t
+                if store is None:
+                    store = torch.empty((len(needed),) + tuple(tap.shape[1:]),
+                                        dtype=torch.float16)
+                store[i:i + len(chunk)].copy_(tap)
+                for offset, key in enumerate(chunk):
+                    taps[key] = store[i + offset]
                 if bar:
                     bar.update(len(chunk))
         if bar:
