@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
+from pedmtl_ros.config import BOX_SOURCES
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import frame_step, FrameCache, split_videos, video_targets
 from pedmtl_ros.engine import prepare_detector
@@ -31,7 +32,6 @@ from pedmtl_ros.progress import Progress
 from pedmtl_ros.tracking import coasted_boxes
 import torch
 
-BOX_SOURCES = ('truth', 'detector', 'tracked')  # where the baseline's boxes come from
 MATCH_IOU = 0.5  # the IoU a detection needs to stand for an annotated pedestrian (VOC's)
 # epochs without a lower validation loss before the baseline stops, per box source (None:
 # never): 10 converges on the annotations' boxes; on a detector's, the validation loss jumps

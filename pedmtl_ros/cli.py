@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 import sys
 
-from pedmtl_ros.config import PRESETS
+from pedmtl_ros.config import ANCHOR_ASSIGNMENTS, BOX_SOURCES, PRESETS
 from pedmtl_ros.errors import InputError, PedmtlError
 
 
@@ -565,7 +565,7 @@ def build_parser():
                             "0: the PIE protocol's 7, which validation keeps)")
     train.add_argument('--iou-loss', type=float, default=0.0,
                        help="weight of a 1 - GIoU box loss beside Darknet's (0: Darknet's only)")
-    train.add_argument('--anchor-assignment', choices=('best', 'free'),
+    train.add_argument('--anchor-assignment', choices=ANCHOR_ASSIGNMENTS,
                        help="best: Darknet's (boxes of a frame may share a cell and anchor); "
                             'free: such a box takes the best anchor free in its cell '
                             "(default: the init checkpoint's, else best)")
@@ -663,7 +663,7 @@ def build_parser():
                                '(0: never; default 10 with --boxes truth, never with detector '
                                'or tracked)')
     baseline.add_argument('--test-root', help='evaluate on the test split of this dataset')
-    baseline.add_argument('--boxes', choices=('truth', 'detector', 'tracked'), default='truth',
+    baseline.add_argument('--boxes', choices=BOX_SOURCES, default='truth',
                           help="the pedestrians' boxes: the annotations' (truth), or a "
                                "detector's matched to them, holding the last one where it "
                                "missed (detector) or coasting on the tracker's filter (tracked)")

@@ -22,6 +22,8 @@ INTENT_CROSSING = 1
 INTENT_UNKNOWN = 255
 # how training gives a ground-truth box its cell and anchor (ModelConfig.anchor_assignment)
 ANCHOR_ASSIGNMENTS = ('best', 'free')
+# where the sequential baseline's boxes come from (pedmtl_ros.baseline)
+BOX_SOURCES = ('truth', 'detector', 'tracked')
 # the Fast DDS profile in config/ for raw images over the default 512 KiB shared-memory segment
 LARGE_IMAGES_PROFILE = 'fastdds_large_images.xml'
 
