@@ -946,7 +946,8 @@ def test_engine_heads_rechecks_back_off_while_the_choice_holds(tiny_model, monke
     frames = iter(_frames(t - 1 + 22 + 14))
     with StreamingEngine(tiny_model, conf_threshold=0.0, nms_threshold=1.0, optimize=True,
                          lookahead=True) as engine:
-        rest, ways, delay = engine.detector.rest, [], {True: 0.05, False: 0.0}
+        # delays far over the tiny model's own time, which a busy host makes jump by tens of ms
+        rest, ways, delay = engine.detector.rest, [], {True: 0.2, False: 0.0}
 
         def slowed_rest(cache):  # the detector's rest, slowed the way (parallel or not) asked
             in_pool = threading.current_thread().name.startswith('pedmtl-head')
@@ -955,7 +956,7 @@ def test_engine_heads_rechecks_back_off_while_the_choice_holds(tiny_model, monke
             return rest(cache)
         monkeypatch.setattr(engine.detector, 'rest', slowed_rest)
         engine.warm_up(choose_heads=True, rounds=2)
-        assert not engine.heads_parallel  # 50 ms slower in parallel
+        assert not engine.heads_parallel  # 200 ms slower in parallel
 
         def run(count):
             ways.clear()
@@ -966,11 +967,11 @@ def test_engine_heads_rechecks_back_off_while_the_choice_holds(tiny_model, monke
         run(t - 1)  # a window filling times nothing
         # each recheck in parallel keeps series: the next comes 2, 4, then 8 frames later
         assert [i for i, way in enumerate(run(22)) if way] == [1, 5, 13, 21]
-        # series turns 20 ms slower (its running mean stays under the 50 ms of parallel's
+        # series turns 80 ms slower (its running mean stays under the 200 ms of parallel's
         # last recheck), parallel fast: 8 frames on, the recheck in parallel changes the
         # choice, and the other way is rechecked 2 frames on again; series is still slower
         # there, so the next is 4 frames later
-        delay.update({True: 0.0, False: 0.02})
+        delay.update({True: 0.0, False: 0.08})
         assert run(14) == [False] * 7 + [True] * 2 + [False] + [True] * 3 + [False]
         assert engine.heads_parallel
 
