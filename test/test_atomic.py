@@ -1,6 +1,6 @@
 """Atomic file writes."""
 
-from pedmtl_ros.atomic import atomic_write_bytes
+from pedmtl_ros.atomic import atomic_open, atomic_write_bytes
 import pytest
 
 
@@ -27,3 +27,26 @@ def test_atomic_write_bytes_honours_umask(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert path.stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_atomic_open_streams_then_replaces(tmp_path):
+    path = tmp_path / 'f.bin'
+    path.write_bytes(b'old')
+    with atomic_open(path) as handle:
+        handle.write(b'head body')
+        handle.seek(0)
+        handle.write(b'HEAD')
+        assert path.read_bytes() == b'old'
+    assert path.read_bytes() == b'HEAD body'
+    assert [p.name for p in tmp_path.iterdir()] == ['f.bin']
+
+
+def test_atomic_open_failure_keeps_old_file_and_no_temp(tmp_path):
+    path = tmp_path / 'f.bin'
+    path.write_bytes(b'old')
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_open(path) as handle:
+            handle.write(b'partial')
+            raise KeyboardInterrupt
+    assert path.read_bytes() == b'old'
+    assert [p.name for p in tmp_path.iterdir()] == ['f.bin']

@@ -1,10 +1,15 @@
 """Training samples: frame cache, targets, protocol windows at the training rate."""
 
+import errno
+import os
+
 import numpy as np
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import (detection_samples, frame_step, FrameCache, split_videos,
                                     video_targets, window_frames, window_samples)
+from pedmtl_ros.data.image import resize_frame
 from pedmtl_ros.data.synthetic import generate, SynthConfig
+from pedmtl_ros.errors import InputError
 import pytest
 
 
@@ -31,6 +36,43 @@ def test_frame_cache_samples_and_resizes(mini, tmp_path):
         cache.frame('set01', 'video_0001', 7)
     again = FrameCache(mini, tmp_path, (64, 96), fps=10).frames('set01', 'video_0001')
     assert np.array_equal(again, frames) and len(list(tmp_path.glob('*.npy'))) == 1
+
+
+def _failing_after(calls, error, real):
+    count = {'n': 0}
+
+    def wrapper(*args, **kwargs):
+        count['n'] += 1
+        if count['n'] > calls:
+            raise error
+        return real(*args, **kwargs)
+    return wrapper
+
+
+@pytest.mark.parametrize('error, raised, message', [
+    (OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)), InputError,
+     r'cannot write the frame cache \(No space left on device\); free space there'),
+    (InputError('clip.mp4', 'not a readable video'), InputError, 'not a readable video'),
+    (KeyboardInterrupt(), KeyboardInterrupt, '^$'),
+])
+def test_frame_cache_failed_write_leaves_no_file(mini, tmp_path, monkeypatch, error, raised,
+                                                 message):
+    monkeypatch.setattr('pedmtl_ros.data.frames.resize_frame',
+                        _failing_after(3, error, resize_frame))
+    cache = FrameCache(mini, tmp_path, (64, 96), fps=10)
+    with pytest.raises(raised, match=message):
+        cache.frames('set01', 'video_0001')
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.undo()
+    assert cache.frames('set01', 'video_0001').shape == (30, 64, 96, 3)
+    assert [p.suffix for p in tmp_path.iterdir()] == ['.npy']
+
+
+def test_frame_cache_unwritable_directory_names_it(mini, tmp_path):
+    blocker = tmp_path / 'file'
+    blocker.write_text('')
+    with pytest.raises(InputError, match=r'file/cache: cannot write the frame cache'):
+        FrameCache(mini, blocker / 'cache', (64, 96), fps=10).frames('set01', 'video_0001')
 
 
 def test_video_targets_normalised_with_intent(mini):

@@ -9,10 +9,11 @@ intention range (``exp_start_point .. critical_point``), as the streaming engine
 
 from dataclasses import dataclass
 import hashlib
-import os
+import io
 from pathlib import Path
 
 import numpy as np
+from pedmtl_ros.atomic import atomic_open
 from pedmtl_ros.config import PIE_CLASSES
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.bags import read_clip
@@ -34,6 +35,22 @@ def frame_step(fps):
     if fps <= 0 or abs(step - round(step)) > 1e-9:
         raise ValueError(f'fps must divide {pie.FPS:g}, got {fps}')
     return int(round(step))
+
+
+def _npy_header(shape):
+    """
+    Give the ``.npy`` (version 1.0) header of a C-ordered uint8 array.
+
+    :param shape: the array's shape
+    :returns: the header bytes, padded by NumPy so the first axis can grow in place
+    """
+    buffer = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buffer, {
+        'descr': np.lib.format.dtype_to_descr(np.dtype(np.uint8)),
+        'fortran_order': False,
+        'shape': tuple(shape),
+    })
+    return buffer.getvalue()
 
 
 class FrameCache:
@@ -69,7 +86,8 @@ class FrameCache:
         :param video_id: ``video_XXXX``
         :returns: ``[n, H, W, 3]`` uint8 RGB (memory-mapped); row ``r`` is video frame
             ``r * step``
-        :raises InputError: when the clip is missing or unreadable
+        :raises InputError: when the clip is missing or unreadable, or the cache cannot be
+            written
         """
         key = (set_id, video_id)
         if key in self._open:
@@ -79,17 +97,44 @@ class FrameCache:
             raise InputError(str(clip), 'no such video file')
         path = self._path(set_id, video_id)
         if not path.is_file():
-            self.dir.mkdir(parents=True, exist_ok=True)
-            rows = []
-            for index, rgb in enumerate(read_clip(clip)):
-                if index % self.step == 0:
-                    rows.append(resize_frame(rgb, self.size))
-            tmp = path.with_suffix(f'.{os.getpid()}.tmp')
-            with open(tmp, 'wb') as handle:
-                np.save(handle, np.stack(rows))
-            os.replace(tmp, path)
+            self._write(clip, path)
         self._open[key] = np.load(path, mmap_mode='r')
         return self._open[key]
+
+    def _write(self, clip, path):
+        """
+        Decode a clip into ``path`` one sampled frame at a time, never half-written.
+
+        The frames stream into a temporary file behind a placeholder ``.npy`` header, which
+        is rewritten with the frame count at the end (NumPy pads the header so that its
+        length does not depend on the first axis). Memory stays at one frame, where stacking
+        a ten-minute PIE clip at 640x360 and 10 fps would hold 4 GB twice.
+
+        :param clip: the video file
+        :param path: the ``.npy`` file to create
+        :raises InputError: when the clip cannot be decoded or the cache cannot be written
+            (a full disk, say); the temporary file is removed either way
+        """
+        shape = (self.size[0], self.size[1], 3)
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            with atomic_open(path) as handle:
+                header = _npy_header((0, *shape))
+                handle.write(header)
+                count = 0
+                for index, rgb in enumerate(read_clip(clip)):
+                    if index % self.step == 0:
+                        handle.write(np.ascontiguousarray(resize_frame(rgb, self.size)).data)
+                        count += 1
+                final = _npy_header((count, *shape))
+                if len(final) != len(header):
+                    raise ValueError(f'the .npy header of {count} frames changed its length')
+                handle.seek(0)
+                handle.write(final)
+        except OSError as exc:
+            reason = exc.strerror or str(exc)
+            raise InputError(str(self.dir), f'cannot write the frame cache ({reason}); free '
+                                            'space there or pass --cache DIR') from exc
 
     def frame(self, set_id, video_id, frame):
         """
