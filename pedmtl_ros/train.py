@@ -27,6 +27,7 @@ import json
 import math
 import os
 from pathlib import Path
+import tempfile
 
 import numpy as np
 from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
@@ -172,6 +173,36 @@ class TrainConfig:
         if not 0 <= self.ema < 1:
             raise ValueError(f'ema must lie in [0, 1), got {self.ema}')
         frame_step(self.fps)
+
+
+def tap_store(directory, shape):
+    """
+    Make the float16 tensor an ``auxiliary`` run keeps its taps in, backed by a file.
+
+    The file is anonymous (unlinked as it is made), so nothing is left in ``directory``
+    however the run ends, and its blocks are reserved up front, so a disk too small stops the
+    run here with a clear error rather than killing it when a page is first written. While
+    the RAM holds the taps this is as fast as memory; past that, the kernel pages them from
+    the file.
+
+    :param directory: the directory the file goes in (the frame cache's)
+    :param shape: the tensor's shape, ``[N, C_tap, H, W]``
+    :returns: a ``shape`` float16 tensor of zeros, memory-mapped
+    :raises InputError: when the file cannot be made there (no space, say)
+    """
+    size = math.prod(shape) * np.dtype(np.float16).itemsize
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=directory) as handle:
+            os.posix_fallocate(handle.fileno(), 0, size)
+            array = np.memmap(handle, dtype=np.float16, mode='r+', shape=tuple(shape))
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+        raise InputError(str(directory), f'cannot hold the {size / 1e9:.2f} GB of tapped '
+                                         f'features ({reason}); free space there or pass '
+                                         '--cache DIR') from exc
+    return torch.from_numpy(array)
 
 
 def default_cache_dir():
@@ -532,7 +563,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         bar = Progress('tapping frozen trunk', len(needed)) if rank == 0 else None
         # every tap lives in one float16 tensor [len(needed), C_tap, H, W], made at the first
         # batch: kept one batch at a time, they left the heap fragmented between the trunk's
-        # freed activations, and 216 videos' 7.7 GB of taps took 24 GB
+        # freed activations, and 216 videos' 7.7 GB of taps took 24 GB. The tensor is a
+        # file in the cache directory (tap_store), so a set whose taps outgrow the RAM pages
+        # them from disk instead of ending the run
         store = None
         with torch.no_grad():
             for i in range(0, len(needed), 16):
@@ -541,8 +574,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                                  for split, v, f, flip in chunk]).to(device)
                 tap, _ = trunk.trunk(x.contiguous(memory_format=torch.channels_last))
                 if store is None:
-                    store = torch.empty((len(needed),) + tuple(tap.shape[1:]),
-                                        dtype=torch.float16)
+                    store = tap_store(cache.dir, (len(needed),) + tuple(tap.shape[1:]))
                 store[i:i + len(chunk)].copy_(tap)
                 for offset, key in enumerate(chunk):
                     taps[key] = store[i + offset]
