@@ -23,6 +23,7 @@ from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
 from pedmtl_ros.config import BOX_SOURCES
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import frame_step, FrameCache, split_videos, video_targets
+from pedmtl_ros.data.store import disk_tensor
 from pedmtl_ros.engine import prepare_detector
 from pedmtl_ros.evaluate import ROWS
 from pedmtl_ros.inference import detections_from_raw, run_frames
@@ -52,11 +53,28 @@ def _tracks(dataset, split, step, seq_len, min_height=0.0):
     return out
 
 
+def _is_channels_last(x):
+    """
+    Tell whether a 4-d tensor is laid out channels-last and not also plain contiguous.
+
+    :param x: ``[N, C, H, W]``
+    :returns: True for channels-last strides
+    """
+    return x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
+
+
 @torch.no_grad()
 def _features(model, cache, dataset, tracks, size_of, progress):
-    """Encode every sampled crop of the given tracks once with the frozen VGG."""
+    """
+    Encode every sampled crop of the given tracks once with the frozen VGG.
+
+    The features of all tracks live in one float16 tensor ``[crops, C, 7, 7]`` backed by a
+    file in the frame cache's directory (:func:`~pedmtl_ros.data.store.disk_tensor`); each
+    track's entry is a view of its rows.
+    """
     feats = {}
     total = sum(len(keep) for _, keep, _ in tracks)
+    store, row = None, 0
     bar = Progress('encoding crops', total) if progress else None
     for track, keep, _ in tracks:
         height, width = size_of[(track.set_id, track.video_id)]
@@ -69,9 +87,17 @@ def _features(model, cache, dataset, tracks, size_of, progress):
             crops.append(crop_pedestrian(image, box))
             boxes.append(track.boxes[i] / np.array([width, height, width, height]))
         x = torch.from_numpy(np.stack(crops)).permute(0, 3, 1, 2).float().div_(255.0)
-        chunks = [model.crop_features(x[j:j + 16]) for j in range(0, len(x), 16)]
+        encoded = torch.cat([model.crop_features(x[j:j + 16]) for j in range(0, len(x), 16)])
+        if store is None:
+            # kept in the layout the VGG gives (channels-last from oneDNN), which the
+            # ConvLSTM's convolutions then read: the same arithmetic as features in memory
+            store = disk_tensor(cache.dir, (total,) + tuple(encoded.shape[1:]), 'crop features',
+                                channels_last=_is_channels_last(encoded))
+        rows = store[row:row + len(encoded)]
+        rows.copy_(encoded)
+        row += len(encoded)
         feats[(track.set_id, track.video_id, track.ped_id)] = (
-            torch.cat(chunks).half(), torch.tensor(np.stack(boxes), dtype=torch.float32))
+            rows, torch.tensor(np.stack(boxes), dtype=torch.float32))
         if bar:
             bar.update(len(keep))
     if bar:

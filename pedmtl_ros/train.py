@@ -27,7 +27,6 @@ import json
 import math
 import os
 from pathlib import Path
-import tempfile
 
 import numpy as np
 from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
@@ -35,6 +34,7 @@ from pedmtl_ros.config import ANCHOR_ASSIGNMENTS, preset
 from pedmtl_ros.data import pie
 from pedmtl_ros.data.frames import (detection_samples, frame_before, frame_step, FrameCache,
                                     split_videos, video_targets, window_frames, window_samples)
+from pedmtl_ros.data.store import disk_tensor
 from pedmtl_ros.engine import prepare_detector
 from pedmtl_ros.errors import InputError
 from pedmtl_ros.model import onednn
@@ -173,36 +173,6 @@ class TrainConfig:
         if not 0 <= self.ema < 1:
             raise ValueError(f'ema must lie in [0, 1), got {self.ema}')
         frame_step(self.fps)
-
-
-def tap_store(directory, shape):
-    """
-    Make the float16 tensor an ``auxiliary`` run keeps its taps in, backed by a file.
-
-    The file is anonymous (unlinked as it is made), so nothing is left in ``directory``
-    however the run ends, and its blocks are reserved up front, so a disk too small stops the
-    run here with a clear error rather than killing it when a page is first written. While
-    the RAM holds the taps this is as fast as memory; past that, the kernel pages them from
-    the file.
-
-    :param directory: the directory the file goes in (the frame cache's)
-    :param shape: the tensor's shape, ``[N, C_tap, H, W]``
-    :returns: a ``shape`` float16 tensor of zeros, memory-mapped
-    :raises InputError: when the file cannot be made there (no space, say)
-    """
-    size = math.prod(shape) * np.dtype(np.float16).itemsize
-    directory = Path(directory)
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=directory) as handle:
-            os.posix_fallocate(handle.fileno(), 0, size)
-            array = np.memmap(handle, dtype=np.float16, mode='r+', shape=tuple(shape))
-    except OSError as exc:
-        reason = exc.strerror or str(exc)
-        raise InputError(str(directory), f'cannot hold the {size / 1e9:.2f} GB of tapped '
-                                         f'features ({reason}); free space there or pass '
-                                         '--cache DIR') from exc
-    return torch.from_numpy(array)
 
 
 def default_cache_dir():
@@ -564,7 +534,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         # every tap lives in one float16 tensor [len(needed), C_tap, H, W], made at the first
         # batch: kept one batch at a time, they left the heap fragmented between the trunk's
         # freed activations, and 216 videos' 7.7 GB of taps took 24 GB. The tensor is a
-        # file in the cache directory (tap_store), so a set whose taps outgrow the RAM pages
+        # file in the cache directory (disk_tensor), so a set whose taps outgrow the RAM pages
         # them from disk instead of ending the run
         store = None
         with torch.no_grad():
@@ -574,7 +544,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                                  for split, v, f, flip in chunk]).to(device)
                 tap, _ = trunk.trunk(x.contiguous(memory_format=torch.channels_last))
                 if store is None:
-                    store = tap_store(cache.dir, (len(needed),) + tuple(tap.shape[1:]))
+                    store = disk_tensor(cache.dir, (len(needed),) + tuple(tap.shape[1:]),
+                                        'tapped features')
                 store[i:i + len(chunk)].copy_(tap)
                 for offset, key in enumerate(chunk):
                     taps[key] = store[i + offset]
@@ -582,6 +553,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                     bar.update(len(chunk))
         if bar:
             bar.close()
+            log(f'taps: {len(needed)} frames, {store.numel() * store.element_size() / 1e9:.2f} '
+                f'GB in an unnamed file under {cache.dir}')
         del trunk
 
     def batch_loss(batch, split, epoch_rng, module):

@@ -27,6 +27,8 @@ def test_baseline_trains_and_reports_honest_rows(tmp_path):
     result = run_baseline(root, tmp_path / 'run', seq_len=4, width_divisor=16, epochs=2,
                           cache_dir=tmp_path / 'cache', progress=False, log=lines.append)
     assert len(lines) == 2 and (tmp_path / 'run' / 'baseline.safetensors').is_file()
+    # the crop features' file had no name: the cache holds the frames alone
+    assert {p.suffix for p in (tmp_path / 'cache').iterdir()} == {'.npy'}
     assert 'random frozen' in result['model'] and 'VGG16/16' in result['model']
     row = result['rows']['all peds']
     tracks = pie.PieDataset(root).intention_tracks('test')

@@ -1,6 +1,5 @@
 """Training: each mode learns on a tiny synthetic set; checkpoints reload; resume repeats."""
 
-import errno
 import json
 import os
 import subprocess
@@ -11,11 +10,10 @@ import numpy as np
 from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
 from pedmtl_ros.data.frames import VideoTargets
 from pedmtl_ros.data.synthetic import generate, SynthConfig
-from pedmtl_ros.errors import InputError
 from pedmtl_ros.model.box_coding import encode_targets
 from pedmtl_ros.model.multitask import MultitaskNet
 from pedmtl_ros.train import (_targets, assignment_order, clip_frames, learning_rate, rank_share,
-                              tap_keys, tap_store, train, TrainConfig, WeightAverage)
+                              tap_keys, train, TrainConfig, WeightAverage)
 import pytest
 import torch
 
@@ -83,7 +81,9 @@ def test_train_amp_warns_on_a_cpu_that_emulates_bfloat16(tiny_set, tmp_path, mon
 
 def test_train_auxiliary_keeps_detector_frozen(tiny_set, tmp_path):
     _, init, _ = tiny_set
-    _, last, _ = _run(tiny_set, tmp_path, 'aux', mode='auxiliary', epochs=2)
+    _, last, logs = _run(tiny_set, tmp_path, 'aux', mode='auxiliary', epochs=2)
+    assert [x for x in logs if x.startswith('taps: ')][0].endswith(
+        f' GB in an unnamed file under {tiny_set[2]}')
     before = load_checkpoint(init)['model'].state_dict()
     after = last['model'].state_dict()
     for key in before:
@@ -92,25 +92,6 @@ def test_train_auxiliary_keeps_detector_frozen(tiny_set, tmp_path):
     assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith('intent.'))
     # the taps' file had no name: the cache holds the frames alone
     assert {p.suffix for p in tiny_set[2].iterdir()} == {'.npy'}
-
-
-def test_tap_store_is_a_zeroed_float16_file_that_leaves_no_name(tmp_path):
-    store = tap_store(tmp_path / 'cache', (3, 2, 4, 5))
-    assert store.shape == (3, 2, 4, 5) and store.dtype == torch.float16
-    assert not store.any()
-    store[1].copy_(torch.full((2, 4, 5), 1.5))
-    assert store.sum().item() == 1.5 * 40 and store[2].sum().item() == 0
-    assert list((tmp_path / 'cache').iterdir()) == []
-
-
-def test_tap_store_without_space_names_the_directory(tmp_path, monkeypatch):
-    def full(fd, offset, size):
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-    monkeypatch.setattr(os, 'posix_fallocate', full)
-    with pytest.raises(InputError, match=r'cache: cannot hold the 0\.50 GB of tapped features '
-                                         r'\(No space left on device\); free space there'):
-        tap_store(tmp_path / 'cache', (10 ** 6, 1, 1, 250))
-    assert list((tmp_path / 'cache').iterdir()) == []
 
 
 def test_train_checkpoint_reloads_identically(tiny_set, tmp_path):
