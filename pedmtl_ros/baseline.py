@@ -22,7 +22,8 @@ import numpy as np
 from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
 from pedmtl_ros.config import BOX_SOURCES
 from pedmtl_ros.data import pie
-from pedmtl_ros.data.frames import frame_step, FrameCache, split_videos, video_targets
+from pedmtl_ros.data.frames import (default_cache_dir, frame_step, FrameCache, split_videos,
+                                    video_targets)
 from pedmtl_ros.data.store import disk_tensor
 from pedmtl_ros.engine import prepare_detector
 from pedmtl_ros.evaluate import ROWS
@@ -316,7 +317,6 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
     :raises ValueError: for a patience under 1 or an unknown box source
     """
     from safetensors.torch import load_file, save_file
-    from pedmtl_ros.train import default_cache_dir
     if patience is not None and patience < 1:
         raise ValueError(f'patience must be at least 1 (or None), got {patience}')
     if boxes not in BOX_SOURCES:

@@ -137,6 +137,30 @@ def cmd_info(args):
     return 0
 
 
+def cmd_cache(args):
+    """
+    Run ``pedmtl cache``: show the frame cache's size, or clear it.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.data.frames import cache_files, clear_cache, default_cache_dir
+    directory = Path(args.cache) if args.cache else default_cache_dir()
+    if directory.exists() and not directory.is_dir():
+        raise InputError(str(directory), 'not a directory')
+    if args.clear:
+        removed, size = clear_cache(directory)
+        print(f'{directory}: removed {removed} files, {size / 1e9:.2f} GB')
+        return 0
+    clips, leftovers = cache_files(directory)
+    size = sum(path.stat().st_size for path in clips + leftovers)
+    line = f'{directory}: {len(clips)} clip{"" if len(clips) == 1 else "s"}, {size / 1e9:.2f} GB'
+    if leftovers:
+        line += f' ({len(leftovers)} temporary files of writes that did not finish)'
+    print(line)
+    return 0
+
+
 def cmd_anchors(args):
     """
     Run ``pedmtl anchors``: fit anchor priors to a split's boxes.
@@ -473,6 +497,12 @@ def build_parser():
     info.add_argument('root', help='the dataset root')
     info.add_argument('--json', action='store_true', help='print JSON')
     info.set_defaults(func=cmd_info)
+
+    cache = verbs.add_parser('cache', help='the frame cache: its size, or --clear it')
+    cache.add_argument('--cache', help='frame cache directory (~/.cache/pedmtl_ros)')
+    cache.add_argument('--clear', action='store_true',
+                       help='remove its clips and leftovers (nothing else there)')
+    cache.set_defaults(func=cmd_cache)
 
     anchors = verbs.add_parser('anchors', help='fit anchor priors to a dataset (k-means, IoU)')
     anchors.add_argument('root', help='a PIE-layout dataset')

@@ -21,8 +21,8 @@ from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
 from pedmtl_ros.compare import window_table
 from pedmtl_ros.config import PIE_CLASSES
 from pedmtl_ros.data import pie
-from pedmtl_ros.data.frames import (frame_before, frame_step, FrameCache, split_videos,
-                                    video_targets, window_samples)
+from pedmtl_ros.data.frames import (default_cache_dir, frame_before, frame_step, FrameCache,
+                                    split_videos, video_targets, window_samples)
 from pedmtl_ros.errors import InputError
 from pedmtl_ros.inference import detections_from_raw, run_frames
 from pedmtl_ros.metrics import (APTable, average_precision, binary_metrics,
@@ -93,7 +93,7 @@ def evaluate(root, checkpoint=None, split='test', batch=8, device='cpu', cache_d
     :raises ValueError: for an unknown precision
     """
     from pedmtl_ros.engine import detector_dtype, prepare_detector
-    from pedmtl_ros.train import assignment_order, default_cache_dir
+    from pedmtl_ros.train import assignment_order
     dtype = detector_dtype(precision)
     path = Path(checkpoint) if checkpoint else default_checkpoint()
     loaded = load_checkpoint(path, device)

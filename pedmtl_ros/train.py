@@ -32,8 +32,9 @@ import numpy as np
 from pedmtl_ros.checkpoint import load_checkpoint, save_checkpoint
 from pedmtl_ros.config import ANCHOR_ASSIGNMENTS, preset
 from pedmtl_ros.data import pie
-from pedmtl_ros.data.frames import (detection_samples, frame_before, frame_step, FrameCache,
-                                    split_videos, video_targets, window_frames, window_samples)
+from pedmtl_ros.data.frames import (default_cache_dir, detection_samples, frame_before,
+                                    frame_step, FrameCache, split_videos, video_targets,
+                                    window_frames, window_samples)
 from pedmtl_ros.data.store import disk_tensor
 from pedmtl_ros.engine import prepare_detector
 from pedmtl_ros.errors import InputError
@@ -173,16 +174,6 @@ class TrainConfig:
         if not 0 <= self.ema < 1:
             raise ValueError(f'ema must lie in [0, 1), got {self.ema}')
         frame_step(self.fps)
-
-
-def default_cache_dir():
-    """
-    Give the frame cache directory.
-
-    :returns: ``$XDG_CACHE_HOME/pedmtl_ros`` (``~/.cache/pedmtl_ros``)
-    """
-    base = os.environ.get('XDG_CACHE_HOME') or Path.home() / '.cache'
-    return Path(base) / 'pedmtl_ros'
 
 
 def learning_rate(config, progress):

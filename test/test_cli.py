@@ -124,6 +124,28 @@ def test_arch_prints_edge16_stride_16_grid(capsys):
     assert '(160x22x40)' in out and 'output 5x2x22x40' in out and 'pooled' not in out
 
 
+def test_cache_reports_then_clears_only_its_files(capsys, tmp_path):
+    cache = tmp_path / 'cache'
+    cache.mkdir()
+    (cache / 'set01_video_0001_640x360_s3_0123456789.npy').write_bytes(b'x' * 2_000_000)
+    (cache / '.set01_video_0002_640x360_s3_0123456789.npy.a1b2c3d4.tmp').write_bytes(b'x')
+    (cache / 'mine.txt').write_text('kept')
+    code, out, _ = _run(capsys, 'cache', '--cache', cache)
+    assert code == 0
+    assert out == f'{cache}: 1 clip, 0.00 GB (1 temporary files of writes that did not finish)\n'
+    code, out, _ = _run(capsys, 'cache', '--cache', cache, '--clear')
+    assert code == 0 and out == f'{cache}: removed 2 files, 0.00 GB\n'
+    assert [p.name for p in cache.iterdir()] == ['mine.txt']
+    code, out, _ = _run(capsys, 'cache', '--cache', cache)
+    assert out == f'{cache}: 0 clips, 0.00 GB\n'
+
+
+def test_cache_refuses_a_file_for_its_directory(capsys, tmp_path):
+    (tmp_path / 'f').write_text('')
+    code, _, err = _run(capsys, 'cache', '--cache', tmp_path / 'f')
+    assert code == 2 and err == f'pedmtl: error: {tmp_path / "f"}: not a directory\n'
+
+
 def test_installed_console_script_runs(tmp_path):
     script = REPO / 'install' / 'pedmtl_ros' / 'lib' / 'pedmtl_ros' / 'pedmtl'
     if not script.exists():

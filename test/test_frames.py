@@ -5,7 +5,8 @@ import os
 
 import numpy as np
 from pedmtl_ros.data import pie
-from pedmtl_ros.data.frames import (detection_samples, frame_step, FrameCache, split_videos,
+from pedmtl_ros.data.frames import (cache_files, clear_cache, default_cache_dir,
+                                    detection_samples, frame_step, FrameCache, split_videos,
                                     video_targets, window_frames, window_samples)
 from pedmtl_ros.data.image import resize_frame
 from pedmtl_ros.data.synthetic import generate, SynthConfig
@@ -73,6 +74,30 @@ def test_frame_cache_unwritable_directory_names_it(mini, tmp_path):
     blocker.write_text('')
     with pytest.raises(InputError, match=r'file/cache: cannot write the frame cache'):
         FrameCache(mini, blocker / 'cache', (64, 96), fps=10).frames('set01', 'video_0001')
+
+
+def test_cache_files_and_clear_cache_touch_only_the_caches_files(mini, tmp_path):
+    clip = FrameCache(mini, tmp_path, (64, 96), fps=10)._path('set01', 'video_0001')
+    FrameCache(mini, tmp_path, (64, 96), fps=10).frames('set01', 'video_0001')
+    killed = [tmp_path / f'.{clip.name}.k2j4x9ab.tmp', clip.with_suffix('.4242.tmp')]
+    others = [tmp_path / 'notes.txt', tmp_path / 'set01_video_0001.npy']
+    for path in killed + others:
+        path.write_bytes(b'x' * 10)
+    (tmp_path / 'sub_64x96_s3_0123456789.npy').mkdir()  # a directory is never the cache's
+    assert cache_files(tmp_path) == ([clip], sorted(killed))
+    size = clip.stat().st_size + 20
+    assert clear_cache(tmp_path) == (3, size)
+    kept = others + [tmp_path / 'sub_64x96_s3_0123456789.npy']
+    assert sorted(tmp_path.iterdir()) == sorted(kept)
+    assert cache_files(tmp_path / 'none') == ([], []) and clear_cache(tmp_path / 'none') == (0, 0)
+
+
+def test_default_cache_dir_follows_xdg_cache_home(tmp_path, monkeypatch):
+    monkeypatch.setenv('XDG_CACHE_HOME', str(tmp_path))
+    assert default_cache_dir() == tmp_path / 'pedmtl_ros'
+    monkeypatch.delenv('XDG_CACHE_HOME')
+    monkeypatch.setenv('HOME', str(tmp_path / 'home'))
+    assert default_cache_dir() == tmp_path / 'home' / '.cache' / 'pedmtl_ros'
 
 
 def test_video_targets_normalised_with_intent(mini):

@@ -10,7 +10,9 @@ intention range (``exp_start_point .. critical_point``), as the streaming engine
 from dataclasses import dataclass
 import hashlib
 import io
+import os
 from pathlib import Path
+import re
 
 import numpy as np
 from pedmtl_ros.atomic import atomic_open
@@ -51,6 +53,60 @@ def _npy_header(shape):
         'shape': tuple(shape),
     })
     return buffer.getvalue()
+
+
+# a clip's cache file (FrameCache._path), and the temporary file a killed write left of one:
+# atomic_open's ``.NAME.XXXXXXXX.tmp``, or ``NAME-stem.PID.tmp`` from before commit eca1243
+_CACHE_NAME = r'[^/]+_\d+x\d+_s\d+_[0-9a-f]{10}'
+_CACHE_FILE = re.compile(rf'^{_CACHE_NAME}\.npy$')
+_CACHE_LEFTOVER = re.compile(rf'^(\.{_CACHE_NAME}\.npy\.[^.]+|{_CACHE_NAME}\.\d+)\.tmp$')
+
+
+def default_cache_dir():
+    """
+    Give the frame cache directory.
+
+    :returns: ``$XDG_CACHE_HOME/pedmtl_ros`` (``~/.cache/pedmtl_ros``)
+    """
+    base = os.environ.get('XDG_CACHE_HOME') or Path.home() / '.cache'
+    return Path(base) / 'pedmtl_ros'
+
+
+def cache_files(directory):
+    """
+    List a frame cache directory's files; any other file there is not the cache's.
+
+    :param directory: the cache directory
+    :returns: ``(clips, leftovers)``: sorted paths of the cached clips, and of temporary files
+        that writes killed before they finished left behind (none when it does not exist)
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        return [], []
+    names = sorted(path.name for path in directory.iterdir() if path.is_file())
+    return ([directory / n for n in names if _CACHE_FILE.match(n)],
+            [directory / n for n in names if _CACHE_LEFTOVER.match(n)])
+
+
+def clear_cache(directory):
+    """
+    Remove a frame cache directory's clips and leftovers, and nothing else there.
+
+    A run that is writing to the cache at the time loses the clip it is writing, and says so.
+
+    :param directory: the cache directory
+    :returns: ``(files, bytes)`` removed
+    """
+    clips, leftovers = cache_files(directory)
+    removed, size = 0, 0
+    for path in clips + leftovers:
+        try:
+            length = path.stat().st_size
+            path.unlink()
+        except FileNotFoundError:  # another process took it first
+            continue
+        removed, size = removed + 1, size + length
+    return removed, size
 
 
 class FrameCache:
