@@ -285,7 +285,8 @@ def cmd_train(args):
     :returns: the exit code
     """
     from pedmtl_ros.train import train, TrainConfig
-    config = TrainConfig(mode=args.mode, preset=args.config, fps=args.fps, epochs=args.epochs,
+    config = TrainConfig(mode=args.mode, preset=args.config, fps=args.fps,
+                         epochs=20 if args.epochs is None else args.epochs,
                          batch_size=args.batch, lr=args.lr, patience=args.patience,
                          seed=args.seed, tap_layer=args.layer,
                          steps_per_epoch=args.steps_per_epoch, val_samples=args.val_samples,
@@ -301,7 +302,7 @@ def cmd_train(args):
                          anchor_assignment=args.anchor_assignment, ema=args.ema,
                          cache_dir=args.cache or '')
     result = train(args.root, args.out, config, init=args.init, resume=args.resume,
-                   head_from=args.head_from)
+                   head_from=args.head_from, epochs=args.epochs if args.resume else None)
     if int(os.environ.get('RANK', 0)) == 0:  # under torchrun, rank 0 reports as it writes
         print(f'best validation loss {result["best_val_loss"]:.4f} after {result["epochs_run"]} '
               f'epochs: {result["best"]}')
@@ -543,7 +544,9 @@ def build_parser():
     train.add_argument('--init', help='start from this checkpoint (auxiliary: the detector)')
     train.add_argument('--resume', help='continue a run from its last.safetensors')
     train.add_argument('--fps', type=float, default=10.0, help='training frame rate (10)')
-    train.add_argument('--epochs', type=int, default=20)
+    train.add_argument('--epochs', type=int,
+                       help='the most epochs (20); with --resume, the epochs to run to in all, '
+                            'extending a finished run of the constant schedule')
     train.add_argument('--batch', type=int, default=8)
     train.add_argument('--lr', type=float, default=1e-3)
     train.add_argument('--weight-decay', type=float, default=5e-4,

@@ -381,7 +381,8 @@ def _plot_curves(path, rows):
     line_plot(path, series, 'epoch', 'loss', 'training curves')
 
 
-def train(root, out_dir, config, init=None, resume=None, log=print, head_from=None):
+def train(root, out_dir, config, init=None, resume=None, log=print, head_from=None,
+          epochs=None):
     """
     Run a training.
 
@@ -395,10 +396,14 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     :param head_from: a checkpoint whose ConvLSTM head the head starts from, where the shapes
         allow (:func:`~pedmtl_ros.model.convlstm.transfer_head`), instead of ``init``'s
         (``keep_head``) or a fresh one: a trained head on a new detector
+    :param epochs: with ``resume``, the epochs to run to in all, in place of the stored
+        configuration's: a finished run of a constant schedule continues as if it had been
+        started with that many (a cosine schedule's decay is set by its epochs, so it cannot)
     :returns: ``{'best_val_loss', 'epochs_run', 'best'}`` (the best checkpoint's path)
     :raises InputError: when the dataset lacks clips or annotations for a split
-    :raises ValueError: for ``auxiliary`` without ``init``, or ``head_from`` with ``resume``
-        or ``fresh_head``
+    :raises ValueError: for ``auxiliary`` without ``init``, ``head_from`` with ``resume`` or
+        ``fresh_head``, or ``epochs`` without ``resume``, under a cosine schedule, or not past
+        the epochs run
     """
     # --- setup ---------------------------------------------------------------------------
     rank, world = int(os.environ.get('RANK', 0)), int(os.environ.get('WORLD_SIZE', 1))
@@ -419,6 +424,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
             if getattr(config, key) is not None}
     if resume and head_from:
         raise ValueError('head_from starts a run; a resumed run has its head already')
+    if epochs is not None and not resume:
+        raise ValueError("epochs overrides a resumed run's; a new run takes config.epochs")
     if head_from and config.fresh_head:
         raise ValueError('head_from and fresh_head contradict each other: choose one')
     head_source = None  # (a trained head the model's head starts from, the file it is in)
@@ -428,6 +435,14 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         config = TrainConfig(**loaded['extra']['train_config'])
         start_epoch, rows = loaded['extra']['epoch'] + 1, loaded['extra']['history']
         best = loaded['extra']['best_val_loss']
+        if epochs is not None:
+            if config.schedule != 'constant':
+                raise ValueError(f'a {config.schedule} schedule decays over its {config.epochs} '
+                                 'epochs, so its run cannot be extended')
+            if epochs <= start_epoch:
+                raise ValueError(f'the run has done {start_epoch} epochs; epochs must exceed '
+                                 f'that, got {epochs}')
+            config = replace(config, epochs=epochs)
     elif init:
         model = load_checkpoint(init)['model']
         changes = {key: value for key, value in head.items()

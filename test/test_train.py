@@ -135,6 +135,32 @@ def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path, ema):
                                    atol=0, msg=key)
 
 
+def test_train_resume_with_epochs_extends_a_finished_run_as_one_longer_run(tiny_set, tmp_path):
+    _, full, _ = _run(tiny_set, tmp_path, 'full', epochs=3)
+    _, short, _ = _run(tiny_set, tmp_path, 'short', epochs=2)
+    assert short['extra']['epoch'] == 1
+    last = str(tmp_path / 'short' / 'last.safetensors')
+    with pytest.raises(ValueError, match='the run has done 2 epochs; epochs must exceed that'):
+        train(tiny_set[0], tmp_path / 'short', TrainConfig(mode='detector'), resume=last, epochs=2)
+    train(tiny_set[0], tmp_path / 'short', TrainConfig(mode='detector'), resume=last, epochs=3,
+          log=lambda _: None)
+    longer = load_checkpoint(tmp_path / 'short' / 'last.safetensors')
+    assert longer['extra']['train_config']['epochs'] == 3
+    assert longer['extra']['history'] == full['extra']['history']
+    for key, value in full['model'].state_dict().items():
+        torch.testing.assert_close(longer['model'].state_dict()[key], value, rtol=0, atol=0,
+                                   msg=key)
+
+
+def test_train_resume_with_epochs_refuses_a_cosine_run_and_a_new_run(tiny_set, tmp_path):
+    _run(tiny_set, tmp_path, 'cos', epochs=1, schedule='cosine')
+    with pytest.raises(ValueError, match='a cosine schedule decays over its 1 epochs'):
+        train(tiny_set[0], tmp_path / 'cos', TrainConfig(mode='detector'),
+              resume=str(tmp_path / 'cos' / 'last.safetensors'), epochs=2)
+    with pytest.raises(ValueError, match='epochs overrides a resumed run'):
+        train(tiny_set[0], tmp_path / 'new', TrainConfig(mode='detector'), epochs=2)
+
+
 def test_weight_average_warms_up_then_keeps_its_decay():
     module = torch.nn.Linear(2, 1)
     with torch.no_grad():
