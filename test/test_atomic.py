@@ -12,11 +12,23 @@ def test_atomic_write_bytes_replaces_whole_file(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ['f.bin']
 
 
-def test_atomic_write_bytes_failure_keeps_old_file_and_no_temp(tmp_path):
+def _write_text_as_bytes(path):
+    atomic_write_bytes(path, 'not bytes')
+
+
+def _interrupt_a_stream(path):
+    with atomic_open(path) as handle:
+        handle.write(b'partial')
+        raise KeyboardInterrupt
+
+
+@pytest.mark.parametrize('write, error', [(_write_text_as_bytes, TypeError),
+                                          (_interrupt_a_stream, KeyboardInterrupt)])
+def test_atomic_write_failure_keeps_old_file_and_no_temp(tmp_path, write, error):
     path = tmp_path / 'f.bin'
     path.write_bytes(b'old')
-    with pytest.raises(TypeError):
-        atomic_write_bytes(path, 'not bytes')
+    with pytest.raises(error):
+        write(path)
     assert path.read_bytes() == b'old'
     assert [p.name for p in tmp_path.iterdir()] == ['f.bin']
 
@@ -38,15 +50,4 @@ def test_atomic_open_streams_then_replaces(tmp_path):
         handle.write(b'HEAD')
         assert path.read_bytes() == b'old'
     assert path.read_bytes() == b'HEAD body'
-    assert [p.name for p in tmp_path.iterdir()] == ['f.bin']
-
-
-def test_atomic_open_failure_keeps_old_file_and_no_temp(tmp_path):
-    path = tmp_path / 'f.bin'
-    path.write_bytes(b'old')
-    with pytest.raises(KeyboardInterrupt):
-        with atomic_open(path) as handle:
-            handle.write(b'partial')
-            raise KeyboardInterrupt
-    assert path.read_bytes() == b'old'
     assert [p.name for p in tmp_path.iterdir()] == ['f.bin']
