@@ -176,6 +176,21 @@ class TrainConfig:
         frame_step(self.fps)
 
 
+def stale_epochs(history):
+    """
+    Count the epochs since validation last improved, as the loop counts them for patience.
+
+    :param history: a run's rows, oldest first, each with ``val_loss``
+    :returns: the epochs at the end of ``history`` whose validation loss was not below every
+        one before it (0 for no history)
+    """
+    best, stale = math.inf, 0
+    for row in history:
+        stale = 0 if row['val_loss'] < best else stale + 1
+        best = min(best, row['val_loss'])
+    return stale
+
+
 def learning_rate(config, progress):
     """
     Give the learning rate at a point of the run.
@@ -397,13 +412,14 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         allow (:func:`~pedmtl_ros.model.convlstm.transfer_head`), instead of ``init``'s
         (``keep_head``) or a fresh one: a trained head on a new detector
     :param epochs: with ``resume``, the epochs to run to in all, in place of the stored
-        configuration's: a finished run of a constant schedule continues as if it had been
-        started with that many (a cosine schedule's decay is set by its epochs, so it cannot)
+        configuration's: a run of a constant schedule that ran all its epochs continues as if
+        it had been started with that many (a cosine schedule's decay is set by its epochs,
+        and a run that stopped early would have stopped there, so neither can)
     :returns: ``{'best_val_loss', 'epochs_run', 'best'}`` (the best checkpoint's path)
     :raises InputError: when the dataset lacks clips or annotations for a split
     :raises ValueError: for ``auxiliary`` without ``init``, ``head_from`` with ``resume`` or
-        ``fresh_head``, or ``epochs`` without ``resume``, under a cosine schedule, or not past
-        the epochs run
+        ``fresh_head``, or ``epochs`` without ``resume``, under a cosine schedule, not past
+        the epochs run, or for a run that stopped early
     """
     # --- setup ---------------------------------------------------------------------------
     rank, world = int(os.environ.get('RANK', 0)), int(os.environ.get('WORLD_SIZE', 1))
@@ -442,6 +458,10 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
             if epochs <= start_epoch:
                 raise ValueError(f'the run has done {start_epoch} epochs; epochs must exceed '
                                  f'that, got {epochs}')
+            if stale_epochs(rows) >= config.patience:
+                raise ValueError(f'the run stopped early after {start_epoch} epochs (no '
+                                 f'validation improvement in {config.patience}), so there is '
+                                 'no run to extend')
             config = replace(config, epochs=epochs)
     elif init:
         model = load_checkpoint(init)['model']
@@ -634,8 +654,10 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     if rank == 0 and config.steps_per_epoch > passes:
         log(f'steps_per_epoch {config.steps_per_epoch} is a cap over one pass '
             f'({passes} batches): each epoch is one pass')
-    stale = 0
+    stale = stale_epochs(rows)  # a resumed run's patience goes on counting where it stopped
     for epoch in range(start_epoch, config.epochs):
+        if stale >= config.patience:  # a resumed run that had stopped early
+            break
         epoch_rng = np.random.default_rng([config.seed, epoch])
         order = epoch_rng.permutation(len(samples['train']))
         batches = [order[i:i + config.batch_size]

@@ -13,7 +13,7 @@ from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.model.box_coding import encode_targets
 from pedmtl_ros.model.multitask import MultitaskNet
 from pedmtl_ros.train import (_targets, assignment_order, clip_frames, learning_rate, rank_share,
-                              tap_keys, train, TrainConfig, WeightAverage)
+                              stale_epochs, tap_keys, train, TrainConfig, WeightAverage)
 import pytest
 import torch
 
@@ -159,6 +159,31 @@ def test_train_resume_with_epochs_refuses_a_cosine_run_and_a_new_run(tiny_set, t
               resume=str(tmp_path / 'cos' / 'last.safetensors'), epochs=2)
     with pytest.raises(ValueError, match='epochs overrides a resumed run'):
         train(tiny_set[0], tmp_path / 'new', TrainConfig(mode='detector'), epochs=2)
+
+
+def test_stale_epochs_counts_since_the_last_improvement():
+    assert stale_epochs([]) == 0
+    losses = [0.5, 0.4, 0.45, 0.4]  # a tie is no improvement, as in the loop
+    assert stale_epochs([{'val_loss': v} for v in losses]) == 2
+    assert stale_epochs([{'val_loss': v} for v in losses + [0.3]]) == 0
+
+
+def test_train_resume_counts_patience_on_and_will_not_extend_an_early_stop(tiny_set, tmp_path):
+    _run(tiny_set, tmp_path, 'run', epochs=2)
+    last = tmp_path / 'run' / 'last.safetensors'
+    loaded = load_checkpoint(last)
+    extra = loaded['extra']
+    # as if epoch 2 had not improved and patience 1 had stopped a 3-epoch run there
+    extra['history'][1]['val_loss'] = extra['history'][0]['val_loss'] + 1.0
+    extra['train_config'].update(patience=1, epochs=3)
+    save_checkpoint(last, loaded['model'], loaded['fps'], extra, loaded['tensors'])
+    with pytest.raises(ValueError, match=r'the run stopped early after 2 epochs \(no '
+                                         r'validation improvement in 1\)'):
+        train(tiny_set[0], tmp_path / 'run', TrainConfig(mode='detector'), resume=str(last),
+              epochs=4)
+    result = train(tiny_set[0], tmp_path / 'run', TrainConfig(mode='detector'),
+                   resume=str(last), log=lambda _: None)
+    assert result['epochs_run'] == 2
 
 
 def test_weight_average_warms_up_then_keeps_its_decay():
