@@ -711,7 +711,10 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                 tensors.update({f'ema.{key}': value for key, value in average.shadow.items()})
             save_checkpoint(out_dir / 'last.safetensors', model, config.fps, extra, tensors)
             with open(out_dir / 'metrics.csv', 'w', newline='') as handle:
-                writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+                # one column order: a resumed run's rows come back from the checkpoint's
+                # JSON metadata with their keys sorted
+                writer = csv.DictWriter(handle, fieldnames=['epoch', 'train_loss', 'val_loss',
+                                                            'lr'])
                 writer.writeheader()
                 writer.writerows(rows)
             _plot_curves(out_dir / 'curves.png', rows)

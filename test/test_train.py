@@ -124,6 +124,9 @@ def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path, ema):
     resumed = load_checkpoint(tmp_path / 'part' / 'last.safetensors')
     assert resumed['extra']['epoch'] == full['extra']['epoch'] == 2
     assert resumed['extra']['history'] == full['extra']['history']
+    csv_text = (tmp_path / 'full' / 'metrics.csv').read_text()
+    assert csv_text.startswith('epoch,train_loss,val_loss,lr\n')
+    assert (tmp_path / 'part' / 'metrics.csv').read_text() == csv_text
     for key, value in full['model'].state_dict().items():
         torch.testing.assert_close(resumed['model'].state_dict()[key], value, rtol=0, atol=0,
                                    msg=key)
