@@ -55,8 +55,8 @@ def _npy_header(shape):
     return buffer.getvalue()
 
 
-# a clip's cache file (FrameCache._path), and the temporary file a killed write left of one:
-# atomic_open's ``.NAME.XXXXXXXX.tmp``, or ``NAME-stem.PID.tmp`` from before commit eca1243
+# a clip's cache file, ``STEM.npy`` (FrameCache._path), and the temporary file a killed write
+# left of one: atomic_open's ``.STEM.npy.XXXXXXXX.tmp``, or ``STEM.PID.tmp`` before eca1243
 _CACHE_NAME = r'[^/]+_\d+x\d+_s\d+_[0-9a-f]{10}'
 _CACHE_FILE = re.compile(rf'^{_CACHE_NAME}\.npy$')
 _CACHE_LEFTOVER = re.compile(rf'^(\.{_CACHE_NAME}\.npy\.[^.]+|{_CACHE_NAME}\.\d+)\.tmp$')
