@@ -300,6 +300,7 @@ def cmd_train(args):
                          flip_windows=args.flip_windows, window_stride=args.window_stride,
                          intent_pool=args.intent_pool, iou_weight=args.iou_loss,
                          anchor_assignment=args.anchor_assignment, ema=args.ema,
+                         freeze_trunk=args.freeze_trunk,
                          cache_dir=args.cache or '')
     result = train(args.root, args.out, config, init=args.init, resume=args.resume,
                    head_from=args.head_from, epochs=args.epochs if args.resume else None)
@@ -605,6 +606,10 @@ def build_parser():
     train.add_argument('--ema', type=float, default=0.0,
                        help='validate and keep as best a moving average of the weights with '
                             'this decay, e.g. 0.995 (0: the weights themselves)')
+    train.add_argument('--freeze-trunk', action='store_true',
+                       help='detector, from --init: train only the layers after the tapped '
+                            "conv, so the trunk and --init's ConvLSTM head stay as they are "
+                            '(the head then needs no new training)')
     train.add_argument('--device', default='cpu')
     train.add_argument('--amp', action='store_true',
                        help='bfloat16 autocast on the CPU too (always on with cuda); fast on '

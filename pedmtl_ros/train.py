@@ -3,7 +3,8 @@ Training, written as one readable loop (in the manner of nanoGPT).
 
 Three modes, as in the paper:
 
-- ``detector``: YOLOv2 on single frames, 4 classes, region loss;
+- ``detector``: YOLOv2 on single frames, 4 classes, region loss; with ``freeze_trunk``
+  only the layers after the tapped conv train, so the head of ``--init`` stays valid;
 - ``auxiliary``: the detector (from ``--init``) frozen, only the ConvLSTM head trains on
   windows of tapped features, which are computed once and cached;
 - ``multitask``: end to end, region loss on each window's last frame plus the intention loss.
@@ -111,6 +112,11 @@ class TrainConfig:
     :param ema: the decay of an exponential moving average of the trained module's weights
         (:class:`WeightAverage`), which validation scores and ``best.safetensors`` holds
         (0: none; the trained weights themselves)
+    :param freeze_trunk: ``detector`` mode from a trained checkpoint: train only the layers
+        after the tapped conv (:meth:`~pedmtl_ros.model.yolov2.YOLOv2.freeze_trunk`). The
+        trunk, its batch-norm statistics and the ConvLSTM head keep the init checkpoint's
+        weights, so its head reads the same tapped maps as before and stays valid. The frozen
+        trunk runs as the optimized engine runs it, without gradients
     """
 
     mode: str
@@ -144,6 +150,7 @@ class TrainConfig:
     amp: bool = False
     cache_dir: str = ''
     ema: float = 0.0
+    freeze_trunk: bool = False
 
     def __post_init__(self):
         """
@@ -173,6 +180,9 @@ class TrainConfig:
             raise ValueError('fresh_head and keep_head contradict each other: choose one')
         if not 0 <= self.ema < 1:
             raise ValueError(f'ema must lie in [0, 1), got {self.ema}')
+        if self.freeze_trunk and self.mode != 'detector':
+            raise ValueError(f'freeze_trunk is a detector-mode option; {self.mode} mode '
+                             'trains the head on a frozen detector or both end to end')
         frame_step(self.fps)
 
 
@@ -372,6 +382,29 @@ class WeightAverage:
                 self.shadow[key].copy_(held)
 
 
+class DetectorRest(torch.nn.Module):
+    """The layers of a detector after its tapped conv, as a module that DDP can wrap."""
+
+    def __init__(self, detector):
+        """
+        Wrap a detector.
+
+        :param detector: a :class:`~pedmtl_ros.model.yolov2.YOLOv2` with a tapped conv
+        """
+        super().__init__()
+        self.detector = detector
+
+    def forward(self, cache):
+        """
+        Finish the detector.
+
+        :param cache: the trunk's outputs that the rest reads, ``{layer index: tensor}``, as
+            :meth:`~pedmtl_ros.model.yolov2.YOLOv2.trunk` gives them
+        :returns: raw region output ``[N, A * (5 + C), H, W]``
+        """
+        return self.detector.rest(cache)
+
+
 def _optimizer_tensors(optimizer):
     state = optimizer.state_dict()
     tensors = {f'optim.{index}.{key}': value for index, slots in state['state'].items()
@@ -417,9 +450,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         and a run that stopped early would have stopped there, so neither can)
     :returns: ``{'best_val_loss', 'epochs_run', 'best'}`` (the best checkpoint's path)
     :raises InputError: when the dataset lacks clips or annotations for a split
-    :raises ValueError: for ``auxiliary`` without ``init``, ``head_from`` with ``resume`` or
-        ``fresh_head``, or ``epochs`` without ``resume``, under a cosine schedule, not past
-        the epochs run, or for a run that stopped early
+    :raises ValueError: for ``auxiliary`` or ``freeze_trunk`` without ``init``, ``head_from``
+        with ``resume`` or ``fresh_head``, or ``epochs`` without ``resume``, under a cosine
+        schedule, not past the epochs run, or for a run that stopped early
     """
     # --- setup ---------------------------------------------------------------------------
     rank, world = int(os.environ.get('RANK', 0)), int(os.environ.get('WORLD_SIZE', 1))
@@ -479,6 +512,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                 f"head: {init}'s, whose settings match (--fresh-head starts one at random)")
     elif config.mode == 'auxiliary':
         raise ValueError('auxiliary training freezes a trained detector: pass --init CK')
+    elif config.freeze_trunk:
+        raise ValueError('freeze_trunk keeps a trained trunk: pass --init CK')
     else:
         model = MultitaskNet(preset(config.preset, **{'tap_layer': 18, **head}))
     if config.anchor_assignment and config.anchor_assignment != model.config.anchor_assignment:
@@ -499,6 +534,14 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         model.detector.to(memory_format=torch.channels_last)
     if config.mode == 'auxiliary':
         model.freeze_detector()
+    fast_trunk = None  # with freeze_trunk, the trunk as the optimized engine runs it
+    if config.freeze_trunk:
+        model.detector.freeze_trunk()
+        # batch norm folded, channels-last, packed for oneDNN: within 1e-5 of the frozen
+        # trunk, as the taps of auxiliary training are, and about twice as fast
+        fast_trunk = copy.deepcopy(model.detector).eval()
+        prepare_detector(fast_trunk, torch.float32,
+                         (config.batch_size, 3) + tuple(fast_trunk.input_size), device)
     dataset = pie.PieDataset(root)
     cache = FrameCache(dataset, config.cache_dir or default_cache_dir(),
                        model.detector.input_size, config.fps)
@@ -524,8 +567,11 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     if resume:
         groups = loaded['extra']['optimizer_groups']
         _restore_optimizer(optimizer, loaded['tensors'], groups)
-    # the module each mode trains: the detector, the intention head, or both
-    net = {'detector': model.detector, 'auxiliary': model.intent, 'multitask': model}[config.mode]
+    # the module each mode trains: the detector (with freeze_trunk, the layers after its
+    # tapped conv, from the trunk's outputs), the intention head, or both
+    net = {'detector': DetectorRest(model.detector) if fast_trunk is not None else
+           model.detector,
+           'auxiliary': model.intent, 'multitask': model}[config.mode]
     # validation runs the module itself, each rank on its share, without DDP's collectives
     inner = net
     if world > 1:
@@ -594,6 +640,10 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
                 x = torch.stack([_image(cache, vids[v], f, fl, g)
                                  for (v, f), fl, g in zip(batch, flips, gains)]).to(device)
                 x = x.contiguous(memory_format=torch.channels_last)
+                if fast_trunk is not None:
+                    # float32, whatever the autocast: the frozen trunk's packed convolutions
+                    with torch.no_grad(), torch.autocast(device.type, enabled=False):
+                        x = fast_trunk.trunk(x)[1]  # the outputs the rest reads
                 # fully occluded pedestrians are invisible: not detection targets
                 targets = [_targets(vids[v], f, fl, visible_only=True)
                            for (v, f), fl in zip(batch, flips)]
@@ -670,6 +720,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         model.train()
         if config.mode == 'auxiliary':
             model.freeze_detector()
+        if config.freeze_trunk:
+            # training runs the frozen trunk's copy; the trunk itself stays as it was left
+            model.detector.freeze_trunk()
         bar = Progress(f'epoch {epoch + 1}/{config.epochs}', len(batches)) if rank == 0 else None
         losses = []
         for index, indices in enumerate(batches):

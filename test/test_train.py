@@ -94,6 +94,36 @@ def test_train_auxiliary_keeps_detector_frozen(tiny_set, tmp_path):
     assert {p.suffix for p in tiny_set[2].iterdir()} == {'.npy'}
 
 
+def _detector_layer(key):
+    """Give a state-dict key's Darknet layer index, or ``None`` outside the detector's."""
+    return int(key.split('.')[3]) if key.startswith('detector.net.layers.') else None
+
+
+def test_train_freeze_trunk_trains_only_the_layers_after_the_tap(tiny_set, tmp_path):
+    _, init, _ = tiny_set
+    _, last, _ = _run(tiny_set, tmp_path, 'frozen', freeze_trunk=True)
+    history = last['extra']['history']
+    assert history[-1]['train_loss'] < history[0]['train_loss']
+    assert last['extra']['train_config']['freeze_trunk'] is True
+    start = load_checkpoint(init)['model']
+    split = start.detector.split
+    before, after = start.state_dict(), last['model'].state_dict()
+    # the trunk (batch-norm statistics too) and the head: the tapped maps the head reads
+    kept = [k for k in before if k.startswith('intent.') or
+            (_detector_layer(k) is not None and _detector_layer(k) < split)]
+    assert any('running_mean' in k for k in kept)
+    for key in kept:
+        assert torch.equal(before[key], after[key]), key
+    rest = [k for k in before if _detector_layer(k) is not None and _detector_layer(k) >= split]
+    assert any(not torch.equal(before[k], after[k]) for k in rest)
+
+
+def test_train_freeze_trunk_needs_a_trained_detector(tiny_set, tmp_path):
+    root, _, _ = tiny_set
+    with pytest.raises(ValueError, match='freeze_trunk keeps a trained trunk: pass --init CK'):
+        train(root, tmp_path / 'x', TrainConfig(mode='detector', freeze_trunk=True))
+
+
 def test_train_checkpoint_reloads_identically(tiny_set, tmp_path):
     _run(tiny_set, tmp_path, 'ck', epochs=1)
     a = load_checkpoint(tmp_path / 'ck' / 'last.safetensors')['model']
@@ -104,9 +134,10 @@ def test_train_checkpoint_reloads_identically(tiny_set, tmp_path):
             assert torch.equal(x, y)
 
 
-@pytest.mark.parametrize('ema', [0.0, 0.9])
-def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path, ema):
-    _, full, _ = _run(tiny_set, tmp_path, 'full', epochs=3, schedule='cosine', ema=ema)
+@pytest.mark.parametrize('ema,freeze_trunk', [(0.0, False), (0.9, False), (0.0, True)])
+def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path, ema, freeze_trunk):
+    _, full, _ = _run(tiny_set, tmp_path, 'full', epochs=3, schedule='cosine', ema=ema,
+                      freeze_trunk=freeze_trunk)
 
     def killed_after_epoch_2(line):
         if line.startswith('epoch 2:'):
@@ -115,7 +146,7 @@ def test_train_resume_repeats_uninterrupted_run(tiny_set, tmp_path, ema):
     root, init, cache = tiny_set
     config = TrainConfig(mode='detector', epochs=3, batch_size=4, lr=3e-3, steps_per_epoch=6,
                          val_samples=8, cache_dir=str(cache), patience=10, schedule='cosine',
-                         ema=ema)
+                         ema=ema, freeze_trunk=freeze_trunk)
     with pytest.raises(KeyboardInterrupt):
         train(root, tmp_path / 'part', config, init=str(init), log=killed_after_epoch_2)
     assert load_checkpoint(tmp_path / 'part' / 'last.safetensors')['extra']['epoch'] == 1
@@ -542,3 +573,6 @@ def test_train_config_validates():
     for decay in (-0.1, 1.0):
         with pytest.raises(ValueError, match='ema must lie in'):
             TrainConfig(mode='detector', ema=decay)
+    for mode in ('auxiliary', 'multitask'):
+        with pytest.raises(ValueError, match='freeze_trunk is a detector-mode option'):
+            TrainConfig(mode=mode, freeze_trunk=True)

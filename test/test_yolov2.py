@@ -68,3 +68,16 @@ def test_yolov2_rejects_cfg_without_region():
     text = TINY_CFG[:TINY_CFG.index('[region]')]
     with pytest.raises(ConfigError, match='must end with a \\[region\\]'):
         YOLOv2(text)
+
+
+def test_yolov2_freeze_trunk_stops_the_trunk_and_leaves_the_rest_training():
+    model = _tiny().train()
+    model.freeze_trunk()
+    frozen = list(model.net.layers)[:model.split]
+    assert not any(p.requires_grad for layer in frozen for p in layer.parameters())
+    assert not any(layer.training for layer in frozen)  # batch-norm statistics stay
+    rest = list(model.net.layers)[model.split:]
+    assert all(p.requires_grad for layer in rest for p in layer.parameters())
+    assert all(layer.training for layer in rest)
+    with pytest.raises(ValueError, match='a plain detector has no tapped conv'):
+        _tiny(tap=None).freeze_trunk()

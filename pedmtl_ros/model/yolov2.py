@@ -61,6 +61,22 @@ class YOLOv2(nn.Module):
         """
         return self.net.shapes[self.split - 1][0]
 
+    def freeze_trunk(self):
+        """
+        Freeze the layers up to the tapped conv, batch-norm statistics too.
+
+        The layers after it still train, so a ConvLSTM head trained on the tapped map stays
+        valid. Call it again after each ``train()``, which would set the statistics moving.
+
+        :raises ValueError: for a plain detector, which has no tapped conv
+        """
+        if self.tap_layer is None:
+            raise ValueError('a plain detector has no tapped conv: its trunk is every layer')
+        for layer in list(self.net.layers)[:self.split]:
+            layer.eval()
+            for parameter in layer.parameters():
+                parameter.requires_grad_(False)
+
     def trunk(self, images):
         """
         Run the shared layers up to the tapped conv.
