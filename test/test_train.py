@@ -436,8 +436,10 @@ def test_train_weight_decay_reaches_the_optimizer(tiny_set, tmp_path):
     assert last['extra']['train_config']['weight_decay'] == 0.05
 
 
-@pytest.mark.parametrize('mode', ['detector', 'auxiliary', 'multitask'])
-def test_train_ddp_ranks_share_uneven_batches_and_rank_0_writes(tiny_set, tmp_path, mode):
+@pytest.mark.parametrize('mode,frozen', [('detector', False), ('detector', True),
+                                         ('auxiliary', False), ('multitask', False)])
+def test_train_ddp_ranks_share_uneven_batches_and_rank_0_writes(tiny_set, tmp_path, mode,
+                                                                frozen):
     # two CPU ranks (gloo) on 5 batches an epoch: a rank with a step more desynchronised
     # DDP's collectives, and the run failed
     root, init, cache = tiny_set
@@ -446,7 +448,7 @@ def test_train_ddp_ranks_share_uneven_batches_and_rank_0_writes(tiny_set, tmp_pa
                '--nproc_per_node=2', '-m', 'pedmtl_ros.cli', 'train', str(root), '--mode', mode,
                '--init', str(init), '--out', str(out), '--epochs', '2', '--batch', '2',
                '--steps-per-epoch', '5', '--val-samples', '5', '--lr', '3e-3',
-               '--patience', '10', '--cache', str(cache)]
+               '--patience', '10', '--cache', str(cache)] + ['--freeze-trunk'] * frozen
     # torchrun's rendezvous files under tmp_path, not /tmp
     env = dict(os.environ, TMPDIR=str(tmp_path))
     run = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True,
@@ -461,6 +463,10 @@ def test_train_ddp_ranks_share_uneven_batches_and_rank_0_writes(tiny_set, tmp_pa
     trained = {k for k, v in last['model'].state_dict().items()
                if v.is_floating_point() and not torch.equal(v, start[k])}
     assert trained  # the ranks' steps reached the weights rank 0 saved
+    if frozen:  # DDP wrapped the layers after the tap alone
+        split = load_checkpoint(init)['model'].detector.split
+        assert all(_detector_layer(k) is not None and _detector_layer(k) >= split
+                   for k in trained)
 
 
 def test_rank_share_gives_every_rank_as_many_batches():
