@@ -593,9 +593,18 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     motion = model.config.lstm_motion  # windows then read the frame before their first too
     box_loss = RegionLossConfig(iou_scale=config.iou_weight, free_anchors=free)
 
+    stale = stale_epochs(rows)  # a resumed run's patience goes on counting where it stopped
+    # a resumed run that ran all its epochs or stopped early has no epoch left to train
+    finished = start_epoch >= config.epochs or stale >= config.patience
+    if rank == 0 and finished:
+        log(f'nothing to train: the run has done its epochs ({start_epoch} of {config.epochs})'
+            if start_epoch >= config.epochs else
+            f'nothing to train: the run stopped early after {start_epoch} epochs (no '
+            f'validation improvement in {config.patience})')
+
     # --- tapped features of the frozen trunk, computed once (auxiliary) --------------------
     taps = {}
-    if config.mode == 'auxiliary':
+    if config.mode == 'auxiliary' and not finished:  # no taps for a run with nothing to train
         needed = tap_keys(samples, step, seq, config.flip_windows, motion)
         # the frozen trunk as the optimized engine runs it (batch norm folded, channels-last,
         # packed for oneDNN): 2.3 times as fast here, and within 1e-5 of the training
@@ -704,7 +713,6 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     if rank == 0 and config.steps_per_epoch > passes:
         log(f'steps_per_epoch {config.steps_per_epoch} is a cap over one pass '
             f'({passes} batches): each epoch is one pass')
-    stale = stale_epochs(rows)  # a resumed run's patience goes on counting where it stopped
     for epoch in range(start_epoch, config.epochs):
         if stale >= config.patience:  # a resumed run that had stopped early
             break

@@ -215,9 +215,24 @@ def test_train_resume_counts_patience_on_and_will_not_extend_an_early_stop(tiny_
                                          r'validation improvement in 1\)'):
         train(tiny_set[0], tmp_path / 'run', TrainConfig(mode='detector'), resume=str(last),
               epochs=4)
+    logs = []
     result = train(tiny_set[0], tmp_path / 'run', TrainConfig(mode='detector'),
-                   resume=str(last), log=lambda _: None)
+                   resume=str(last), log=logs.append)
     assert result['epochs_run'] == 2
+    assert logs == ['nothing to train: the run stopped early after 2 epochs (no validation '
+                    'improvement in 1)']
+
+
+def test_train_resume_of_a_finished_auxiliary_run_taps_nothing(tiny_set, tmp_path):
+    _run(tiny_set, tmp_path, 'aux', mode='auxiliary', epochs=1)
+    last = tmp_path / 'aux' / 'last.safetensors'
+    before = last.read_bytes()
+    logs = []
+    result = train(tiny_set[0], tmp_path / 'aux', TrainConfig(mode='auxiliary'),
+                   resume=str(last), log=logs.append)
+    assert result['epochs_run'] == 1
+    assert logs == ['nothing to train: the run has done its epochs (1 of 1)']  # no taps: line
+    assert last.read_bytes() == before
 
 
 def test_weight_average_warms_up_then_keeps_its_decay():
