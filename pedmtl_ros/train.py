@@ -451,8 +451,10 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     :returns: ``{'best_val_loss', 'epochs_run', 'best'}`` (the best checkpoint's path)
     :raises InputError: when the dataset lacks clips or annotations for a split
     :raises ValueError: for ``auxiliary`` or ``freeze_trunk`` without ``init``, ``head_from``
-        with ``resume`` or ``fresh_head``, or ``epochs`` without ``resume``, under a cosine
-        schedule, not past the epochs run, or for a run that stopped early
+        with ``resume`` or ``fresh_head``, ``epochs`` without ``resume``, under a cosine
+        schedule, not past the epochs run, or for a run that stopped early, or
+        ``freeze_trunk`` with a head setting, ``fresh_head``, ``head_from`` or anchor
+        assignment that differs from ``init``'s
     """
     # --- setup ---------------------------------------------------------------------------
     rank, world = int(os.environ.get('RANK', 0)), int(os.environ.get('WORLD_SIZE', 1))
@@ -500,6 +502,12 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         model = load_checkpoint(init)['model']
         changes = {key: value for key, value in head.items()
                    if getattr(model.config, key) != value}
+        reassigned = config.anchor_assignment not in (None, model.config.anchor_assignment)
+        if config.freeze_trunk and (changes or config.fresh_head or head_from or reassigned):
+            # the head's tap, its weights and the slots it reads intention at stay init's
+            raise ValueError(f"freeze_trunk keeps {init}'s head as it was trained: a changed "
+                             'head setting, --fresh-head, --head-from or another anchor '
+                             'assignment would not')
         if changes or config.fresh_head:
             # the same detector, tapped elsewhere or with another head: a fresh head
             fresh = MultitaskNet(replace(model.config, **changes))
@@ -538,7 +546,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     if config.freeze_trunk:
         model.detector.freeze_trunk()
         # batch norm folded, channels-last, packed for oneDNN: within 1e-5 of the frozen
-        # trunk, as the taps of auxiliary training are, and about twice as fast
+        # trunk, as the trunk that taps for auxiliary training is (2.3 times as fast here)
         fast_trunk = copy.deepcopy(model.detector).eval()
         prepare_detector(fast_trunk, torch.float32,
                          (config.batch_size, 3) + tuple(fast_trunk.input_size), device)

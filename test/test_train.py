@@ -124,6 +124,17 @@ def test_train_freeze_trunk_needs_a_trained_detector(tiny_set, tmp_path):
         train(root, tmp_path / 'x', TrainConfig(mode='detector', freeze_trunk=True))
 
 
+@pytest.mark.parametrize('change', [{'lstm_hidden': (4, 4, 4)}, {'fresh_head': True},
+                                    {'anchor_assignment': 'free'}, {'head_from': 'init'}])
+def test_train_freeze_trunk_refuses_to_change_the_head(tiny_set, tmp_path, change):
+    root, init, _ = tiny_set
+    head_from = str(init) if change.pop('head_from', None) else None
+    config = TrainConfig(mode='detector', freeze_trunk=True, **change)
+    with pytest.raises(ValueError, match="freeze_trunk keeps .*'s head as it was trained"):
+        train(root, tmp_path / 'x', config, init=str(init), head_from=head_from)
+    assert not (tmp_path / 'x' / 'last.safetensors').exists()
+
+
 def test_train_checkpoint_reloads_identically(tiny_set, tmp_path):
     _run(tiny_set, tmp_path, 'ck', epochs=1)
     a = load_checkpoint(tmp_path / 'ck' / 'last.safetensors')['model']
