@@ -464,8 +464,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         if device.type == 'cuda':
             torch.cuda.set_device(device)  # each rank's NCCL communicator on its own GPU
         torch.distributed.init_process_group('nccl' if device.type == 'cuda' else 'gloo')
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = Path(out_dir)  # made at the loop, so a refused run leaves no directory
     torch.manual_seed(config.seed)
     start_epoch, rows, best = 0, [], math.inf
     head = {key: getattr(config, key)
@@ -717,6 +716,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         return _all_mean(total, count, world, device)  # the same on every rank: the same stop
 
     # --- the loop --------------------------------------------------------------------------
+    out_dir.mkdir(parents=True, exist_ok=True)
     passes = math.ceil(len(samples['train']) / config.batch_size)  # batches in one pass
     if rank == 0 and config.steps_per_epoch > passes:
         log(f'steps_per_epoch {config.steps_per_epoch} is a cap over one pass '

@@ -132,7 +132,7 @@ def test_train_freeze_trunk_refuses_to_change_the_head(tiny_set, tmp_path, chang
     config = TrainConfig(mode='detector', freeze_trunk=True, **change)
     with pytest.raises(ValueError, match="freeze_trunk keeps .*'s head as it was trained"):
         train(root, tmp_path / 'x', config, init=str(init), head_from=head_from)
-    assert not (tmp_path / 'x' / 'last.safetensors').exists()
+    assert not (tmp_path / 'x').exists()  # a refused run leaves no run directory
 
 
 def test_train_checkpoint_reloads_identically(tiny_set, tmp_path):
@@ -583,6 +583,7 @@ def test_train_auxiliary_needs_init(tiny_set, tmp_path):
     root, _, _ = tiny_set
     with pytest.raises(ValueError, match='pass --init'):
         train(root, tmp_path / 'x', TrainConfig(mode='auxiliary'))
+    assert not (tmp_path / 'x').exists()
 
 
 def test_train_config_validates():
