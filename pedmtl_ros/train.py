@@ -382,6 +382,24 @@ class WeightAverage:
                 self.shadow[key].copy_(held)
 
 
+def engine_copy(detector, batch, device):
+    """
+    Copy a frozen detector as the optimized engine runs it, for its trunk's outputs.
+
+    Batch norm is folded, the layout channels-last and the convolutions packed for oneDNN
+    (:func:`~pedmtl_ros.engine.prepare_detector`): 2.3 times as fast here as the training
+    model's trunk, and within 1e-5 of it. The detector itself is not changed.
+
+    :param detector: a :class:`~pedmtl_ros.model.yolov2.YOLOv2`
+    :param batch: the frames per call it is packed for
+    :param device: the device it runs on
+    :returns: the copy, float32, in eval mode
+    """
+    fast = copy.deepcopy(detector).eval()
+    prepare_detector(fast, torch.float32, (batch, 3) + tuple(fast.input_size), device)
+    return fast
+
+
 class DetectorRest(torch.nn.Module):
     """The layers of a detector after its tapped conv, as a module that DDP can wrap."""
 
@@ -544,11 +562,7 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     fast_trunk = None  # with freeze_trunk, the trunk as the optimized engine runs it
     if config.freeze_trunk:
         model.detector.freeze_trunk()
-        # batch norm folded, channels-last, packed for oneDNN: within 1e-5 of the frozen
-        # trunk, as the trunk that taps for auxiliary training is (2.3 times as fast here)
-        fast_trunk = copy.deepcopy(model.detector).eval()
-        prepare_detector(fast_trunk, torch.float32,
-                         (config.batch_size, 3) + tuple(fast_trunk.input_size), device)
+        fast_trunk = engine_copy(model.detector, config.batch_size, device)
     dataset = pie.PieDataset(root)
     cache = FrameCache(dataset, config.cache_dir or default_cache_dir(),
                        model.detector.input_size, config.fps)
@@ -613,11 +627,9 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     taps = {}
     if config.mode == 'auxiliary' and not finished:  # no taps for a run with nothing to train
         needed = tap_keys(samples, step, seq, config.flip_windows, motion)
-        # the frozen trunk as the optimized engine runs it (batch norm folded, channels-last,
-        # packed for oneDNN): 2.3 times as fast here, and within 1e-5 of the training
-        # model's, far inside the float16 the taps are kept in (1e-3)
-        trunk = copy.deepcopy(model.detector).eval()
-        prepare_detector(trunk, torch.float32, (16, 3) + tuple(trunk.input_size), device)
+        # within 1e-5 of the training model's trunk, far inside the float16 the taps are kept
+        # in (1e-3)
+        trunk = engine_copy(model.detector, 16, device)
         bar = Progress('tapping frozen trunk', len(needed)) if rank == 0 else None
         # every tap lives in one float16 tensor [len(needed), C_tap, H, W], made at the first
         # batch: kept one batch at a time, they left the heap fragmented between the trunk's
