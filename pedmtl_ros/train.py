@@ -562,6 +562,8 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
     fast_trunk = None  # with freeze_trunk, the trunk as the optimized engine runs it
     if config.freeze_trunk:
         model.detector.freeze_trunk()
+        # training runs this copy, never the trunk itself, so model.train() cannot move its
+        # batch-norm statistics
         fast_trunk = engine_copy(model.detector, config.batch_size, device)
     dataset = pie.PieDataset(root)
     cache = FrameCache(dataset, config.cache_dir or default_cache_dir(),
@@ -748,9 +750,6 @@ def train(root, out_dir, config, init=None, resume=None, log=print, head_from=No
         model.train()
         if config.mode == 'auxiliary':
             model.freeze_detector()
-        if config.freeze_trunk:
-            # training runs the frozen trunk's copy; the trunk itself stays as it was left
-            model.detector.freeze_trunk()
         bar = Progress(f'epoch {epoch + 1}/{config.epochs}', len(batches)) if rank == 0 else None
         losses = []
         for index, indices in enumerate(batches):
