@@ -4,7 +4,7 @@ from conftest import DARKNET_CFGS, randomize_bn, shared_file, TINY_CFG
 import numpy as np
 from pedmtl_ros.errors import ConfigError
 from pedmtl_ros.model.darknet import (BN_MOMENTUM, Darknet, darknet_reorg, DarknetBatchNorm,
-                                      MaxPoolLayer)
+                                      MaxPoolLayer, ROWS_BN_WIDTH, rows_view)
 from pedmtl_ros.model.darknet_cfg import parse_cfg_text, read_cfg
 from pedmtl_ros.model.darknet_weights import count_floats
 import pytest
@@ -152,6 +152,52 @@ def test_batchnorm_train_matches_darknet_form_and_its_gradient(shape):
     # and not by chance: without the unbiased-variance factor they part by more than 1e-5
     assert (got - want).abs().max() < 1e-5 < (torch.nn.functional.batch_norm(
         x, None, None, bn.weight, bn.bias, True, 0.0, 1e-12) - want).abs().max()
+
+
+@pytest.mark.parametrize('shape', [(2, 8, 6, 10), (1, 3, 3, 5), (4, 8, 2, 2)])
+def test_batchnorm_train_channels_last_few_channels_matches_the_fused_op(shape):
+    # channels-last maps under 16 channels train through row sums: the same outputs,
+    # gradients and rolling statistics as the fused op on the same values
+    bn = DarknetBatchNorm(shape[1]).train()
+    randomize_bn(bn, seed=4)
+    fused = DarknetBatchNorm(shape[1]).train()
+    fused.load_state_dict(bn.state_dict())
+    values = torch.randn(shape) * 3 + 2
+    weight = torch.randn(shape)
+    x = values.contiguous(memory_format=torch.channels_last).requires_grad_()
+    got = bn(x)
+    assert type(got.grad_fn).__name__ == 'RowsBatchNormBackward'
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    grads = torch.autograd.grad((got * weight).sum(), (x, bn.weight, bn.bias))
+    y = values.clone().requires_grad_()
+    want = fused(y)
+    assert type(want.grad_fn).__name__ != 'RowsBatchNormBackward'
+    wants = torch.autograd.grad((want * weight).sum(), (y, fused.weight, fused.bias))
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    for grad, expected in zip(grads, wants):
+        torch.testing.assert_close(grad, expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(bn.running_mean, fused.running_mean)
+    torch.testing.assert_close(bn.running_var, fused.running_var)
+
+
+@pytest.mark.parametrize('layout, channels, dtype', [
+    (torch.contiguous_format, 8, torch.float32), (torch.channels_last, 16, torch.float32),
+    (torch.channels_last, 8, torch.float64)])
+def test_batchnorm_train_keeps_the_fused_op_elsewhere(layout, channels, dtype):
+    bn = DarknetBatchNorm(channels).to(dtype).train()
+    x = torch.randn(2, channels, 4, 6, dtype=dtype).contiguous(memory_format=layout)
+    assert type(bn(x.requires_grad_()).grad_fn).__name__ != 'RowsBatchNormBackward'
+
+
+def test_rows_view_is_a_view_of_whole_pixels():
+    x = torch.randn(2, 8, 3, 4).contiguous(memory_format=torch.channels_last)
+    rows, k = rows_view(x)
+    assert k * 8 >= ROWS_BN_WIDTH and rows.shape == (2 * 3 * 4 // k, k * 8)
+    assert rows.data_ptr() == x.data_ptr()
+    # row 0 holds pixels (0, 0, 0), (0, 0, 1), ... with their channels side by side
+    torch.testing.assert_close(rows[0, 8:16], x[0, :, 0, 1])
+    odd = torch.randn(1, 8, 3, 5).contiguous(memory_format=torch.channels_last)
+    assert rows_view(odd)[1] == 1  # 15 pixels: one a row
 
 
 def test_batchnorm_train_one_value_a_channel_returns_the_bias():

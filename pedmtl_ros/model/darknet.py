@@ -24,6 +24,101 @@ TRAIN_BN_EPS = 1e-12
 # here move the weights too fast for such a slow average, so they use PyTorch's 0.1
 BN_MOMENTUM = 0.1
 LEAKY_SLOPE = 0.1
+# channels-last maps of fewer channels than this train through sums over the rows of their
+# memory (:class:`RowsBatchNorm`): at ``[8, 8, 360, 640]`` (edge16's first conv over a batch of
+# 8) PyTorch's fused kernel took 38-65 ms forward and 54-201 ms backward on this project's
+# CPU, the row sums 14-37 and 18-44 ms; from 16 channels the fused kernel is the faster
+ROWS_BN_CHANNELS = 16
+# the rows the row sums reduce hold at least this many values (a wide, vectorized reduction)
+ROWS_BN_WIDTH = 64
+
+
+def rows_view(x):
+    """
+    View a channels-last map's memory as rows of whole pixels.
+
+    :param x: ``[N, C, H, W]``, channels-last contiguous
+    :returns: ``(rows, k)``: ``rows`` is ``[N * H * W / k, k * C]``, ``k`` pixels a row (a
+        power of two, so that a row holds at least :data:`ROWS_BN_WIDTH` values where the
+        pixel count allows)
+    """
+    n, c, h, w = x.shape
+    pixels = n * h * w
+    k = 1
+    while k * c < ROWS_BN_WIDTH and pixels % (2 * k) == 0:
+        k *= 2
+    # [N, C, H, W] channels-last -> [N, H, W, C] (contiguous) -> [N H W / k, k C]: views
+    return x.permute(0, 2, 3, 1).reshape(pixels // k, k * c), k
+
+
+class RowsBatchNorm(torch.autograd.Function):
+    """
+    Training batch norm of a channels-last map, as ``F.batch_norm`` computes it, by row sums.
+
+    The statistics are per-column sums of :func:`rows_view`'s rows, combined in float64, the
+    variance over the centred values; the outputs are one ``addcmul``. Against a float64
+    reference at ``[8, 8, 360, 640]`` its outputs were within 5e-7, ``F.batch_norm``'s
+    channels-last kernel's within 9e-4.
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, running_mean, running_var, momentum, eps):
+        """
+        Normalise by the batch statistics; update the rolling ones (unbiased variance).
+
+        :param ctx: autograd's context
+        :param x: ``[N, C, H, W]`` float32, channels-last contiguous, over one value a channel
+        :param weight: ``[C]``
+        :param bias: ``[C]``
+        :param running_mean: ``[C]``, updated in place
+        :param running_var: ``[C]``, updated in place
+        :param momentum: the rolling statistics' update rate
+        :param eps: added to the biased variance under the square root
+        :returns: ``[N, C, H, W]`` channels-last
+        """
+        n, c, h, w = x.shape
+        rows, k = rows_view(x)
+        count = rows.shape[0] * k
+        mean = rows.sum(0).double().view(k, c).sum(0) / count
+        centred = torch.sub(rows, mean.float().repeat(k)).square_()
+        var = centred.sum(0).double().view(k, c).sum(0) / count
+        del centred
+        invstd = torch.rsqrt(var + eps).float()
+        mean = mean.float()
+        scale = weight * invstd
+        y = torch.addcmul((bias - mean * scale).repeat(k), rows, scale.repeat(k))
+        running_mean.mul_(1 - momentum).add_(momentum * mean)
+        running_var.mul_(1 - momentum).add_(momentum * var.float() * (count / (count - 1)))
+        ctx.save_for_backward(x, weight, mean, invstd)
+        # [N H W / k, k C] -> [N, H, W, C] -> [N, C, H, W] channels-last: views
+        return y.view(n, h, w, c).permute(0, 3, 1, 2)
+
+    @staticmethod
+    def backward(ctx, grad):
+        """
+        Back-propagate ``grad`` through the normalisation.
+
+        :param ctx: autograd's context
+        :param grad: ``[N, C, H, W]``
+        :returns: the gradients of ``x`` (``[N, C, H, W]`` channels-last), ``weight`` and
+            ``bias`` (``[C]``), and ``None`` for the rest
+        """
+        x, weight, mean, invstd = ctx.saved_tensors
+        n, c, h, w = x.shape
+        rows, k = rows_view(x)
+        grads, _ = rows_view(grad.contiguous(memory_format=torch.channels_last))
+        count = rows.shape[0] * k
+        grad_bias = grads.sum(0).view(k, c).sum(0)
+        # sum(grad * xhat), xhat = (x - mean) * invstd
+        grad_weight = ((grads * rows).sum(0).view(k, c).sum(0) - mean * grad_bias) * invstd
+        # dx = weight * invstd * (grad - grad_bias / count - xhat * grad_weight / count)
+        #    = a * grad + b * x + (-a * grad_bias / count - b * mean)
+        a = weight * invstd
+        b = -a * invstd * grad_weight / count
+        dx = torch.addcmul((-a * grad_bias / count - b * mean).repeat(k), grads, a.repeat(k))
+        dx.addcmul_(rows, b.repeat(k))
+        return (dx.view(n, h, w, c).permute(0, 3, 1, 2), grad_weight, grad_bias,
+                None, None, None, None)
 
 
 class DarknetBatchNorm(nn.Module):
@@ -36,9 +131,11 @@ class DarknetBatchNorm(nn.Module):
     normalises with PyTorch's fused batch norm, ``(x - mean) / sqrt(var + 1e-12)`` over the
     biased batch variance, its weight scaled to Darknet's unbiased one. Its forward and
     backward passes take a quarter to a third of the time of the same arithmetic spelled out
-    (25.8 against 76.5 ms at ``[8, 16, 180, 320]`` on this project's CPU). The two forms
-    differ only in where the epsilon sits, by about ``1e-6 / sqrt(var)`` relative (both give
-    about ``1e6`` on a constant channel).
+    (25.8 against 76.5 ms at ``[8, 16, 180, 320]`` on this project's CPU); a float32
+    channels-last map of under :data:`ROWS_BN_CHANNELS` channels on the CPU takes
+    :class:`RowsBatchNorm` instead, the same arithmetic faster there. The two forms differ
+    only in where the epsilon sits, by about ``1e-6 / sqrt(var)`` relative (both give about
+    ``1e6`` on a constant channel).
     """
 
     def __init__(self, channels):
@@ -65,6 +162,11 @@ class DarknetBatchNorm(nn.Module):
             # the fused op divides by the biased deviation, sqrt((count - 1) / count) times
             # Darknet's unbiased one: the weight takes that factor
             weight = self.weight * math.sqrt((count - 1) / count)
+            if (x.shape[1] < ROWS_BN_CHANNELS and x.dtype == torch.float32 and
+                    x.device.type == 'cpu' and
+                    x.is_contiguous(memory_format=torch.channels_last)):
+                return RowsBatchNorm.apply(x, weight, self.bias, self.running_mean,
+                                           self.running_var, BN_MOMENTUM, TRAIN_BN_EPS)
             return F.batch_norm(x, self.running_mean, self.running_var, weight, self.bias,
                                 True, BN_MOMENTUM, TRAIN_BN_EPS)
         if self.training:
