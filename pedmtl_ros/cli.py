@@ -284,7 +284,9 @@ def cmd_train(args):
     :param args: parsed arguments
     :returns: the exit code
     """
-    from pedmtl_ros.train import train, TrainConfig
+    from pedmtl_ros.engine import pin_malloc
+    from pedmtl_ros.train import train, TRAIN_MALLOC, TrainConfig
+    pin_malloc(**TRAIN_MALLOC)  # before the first batch: its blocks stay on the heap
     config = TrainConfig(mode=args.mode, preset=args.config, fps=args.fps,
                          epochs=20 if args.epochs is None else args.epochs,
                          batch_size=args.batch, lr=args.lr, patience=args.patience,

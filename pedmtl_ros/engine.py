@@ -1116,11 +1116,19 @@ def pin_malloc(libc=None, mmap_threshold=32 << 20, trim_threshold=64 << 20):
     which reads like growth. Fixed thresholds switch the dynamic adjustment off and keep
     such blocks on the heap from the first frame, so warm-up reaches the high-water mark.
 
+    ``pedmtl train`` calls it too, with thresholds over its largest blocks
+    (:data:`~pedmtl_ros.train.TRAIN_MALLOC`).
+
     :param libc: the C library (``None``: load glibc; a parameter for tests)
-    :param mmap_threshold: bytes from which an allocation is mmapped (32 MiB, glibc's most)
+    :param mmap_threshold: bytes from which an allocation is mmapped (32 MiB by default)
     :param trim_threshold: free bytes at the heap top before it is given back (64 MiB)
-    :returns: whether both thresholds were set (``False`` without glibc)
+    :returns: whether both thresholds were set (``False`` without glibc, or where it refused)
+    :raises ValueError: for a threshold outside ``1 .. 2**31 - 1`` (``mallopt`` takes a C
+        ``int``: a larger value would wrap, and 4 GiB would set 0)
     """
+    for name, value in (('mmap_threshold', mmap_threshold), ('trim_threshold', trim_threshold)):
+        if not 0 < value < 1 << 31:
+            raise ValueError(f'{name} must be in 1 .. 2**31 - 1 (a C int), got {value}')
     if libc is None:
         try:
             libc = ctypes.CDLL('libc.so.6')

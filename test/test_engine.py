@@ -14,6 +14,7 @@ from pedmtl_ros.engine import available_cores, BACKGROUND_NICE, background_threa
     FeatureRing, pin_malloc, RollingWindows, StreamingEngine
 from pedmtl_ros.model.convlstm import ConvLSTMHead
 from pedmtl_ros.model.multitask import MultitaskNet
+from pedmtl_ros.train import TRAIN_MALLOC
 import pytest
 import torch
 
@@ -1085,6 +1086,21 @@ def test_pin_malloc_sets_both_thresholds_or_says_it_could_not():
     assert pin_malloc(libc, 1 << 20, 2 << 20) is True
     assert libc.calls == [(-3, 1 << 20), (-1, 2 << 20)]  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD
     assert pin_malloc(FakeLibc(0)) is False  # glibc refused (a value over its maximum)
+    libc = FakeLibc(1)
+    assert pin_malloc(libc, **TRAIN_MALLOC) is True
+    assert [value for _, value in libc.calls] == [TRAIN_MALLOC['mmap_threshold'],
+                                                  TRAIN_MALLOC['trim_threshold']]
+
+
+@pytest.mark.parametrize('kwargs', [{'mmap_threshold': 4 << 30}, {'trim_threshold': 1 << 31},
+                                    {'mmap_threshold': 0}])
+def test_pin_malloc_refuses_a_threshold_that_is_not_a_c_int(kwargs):
+    class Refuse:
+        def mallopt(self, option, value):
+            raise AssertionError('mallopt was called')
+
+    with pytest.raises(ValueError, match='C int'):
+        pin_malloc(Refuse(), **kwargs)
 
 
 def test_engine_rolling_windows_of_the_shipped_weights_equal_the_reference():
