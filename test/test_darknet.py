@@ -180,6 +180,22 @@ def test_batchnorm_train_channels_last_few_channels_matches_the_fused_op(shape):
     torch.testing.assert_close(bn.running_var, fused.running_var)
 
 
+def test_batchnorm_train_channels_last_without_input_gradient_trains_its_weights():
+    # an input that needs no gradient (a frozen conv before it): only weight and bias get one
+    bn = DarknetBatchNorm(8).train()
+    randomize_bn(bn, seed=5)
+    fused = DarknetBatchNorm(8).train()
+    fused.load_state_dict(bn.state_dict())
+    values = torch.randn(2, 8, 4, 6) * 2 - 1
+    got = bn(values.contiguous(memory_format=torch.channels_last))
+    want = fused(values)
+    weight = torch.randn(values.shape)
+    grads = torch.autograd.grad((got * weight).sum(), (bn.weight, bn.bias))
+    wants = torch.autograd.grad((want * weight).sum(), (fused.weight, fused.bias))
+    for grad, expected in zip(grads, wants):
+        torch.testing.assert_close(grad, expected, rtol=1e-4, atol=1e-4)
+
+
 @pytest.mark.parametrize('layout, channels, dtype', [
     (torch.contiguous_format, 8, torch.float32), (torch.channels_last, 16, torch.float32),
     (torch.channels_last, 8, torch.float64)])

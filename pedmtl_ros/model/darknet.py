@@ -67,7 +67,8 @@ class RowsBatchNorm(torch.autograd.Function):
         Normalise by the batch statistics; update the rolling ones (unbiased variance).
 
         :param ctx: autograd's context
-        :param x: ``[N, C, H, W]`` float32, channels-last contiguous, over one value a channel
+        :param x: ``[N, C, H, W]`` float32, channels-last contiguous, more than one value a
+            channel
         :param weight: ``[C]``
         :param bias: ``[C]``
         :param running_mean: ``[C]``, updated in place
@@ -100,8 +101,8 @@ class RowsBatchNorm(torch.autograd.Function):
 
         :param ctx: autograd's context
         :param grad: ``[N, C, H, W]``
-        :returns: the gradients of ``x`` (``[N, C, H, W]`` channels-last), ``weight`` and
-            ``bias`` (``[C]``), and ``None`` for the rest
+        :returns: the gradients of ``x`` (``[N, C, H, W]`` channels-last; ``None`` where it
+            needs none), ``weight`` and ``bias`` (``[C]``), and ``None`` for the rest
         """
         x, weight, mean, invstd = ctx.saved_tensors
         n, c, h, w = x.shape
@@ -111,6 +112,8 @@ class RowsBatchNorm(torch.autograd.Function):
         grad_bias = grads.sum(0).view(k, c).sum(0)
         # sum(grad * xhat), xhat = (x - mean) * invstd
         grad_weight = ((grads * rows).sum(0).view(k, c).sum(0) - mean * grad_bias) * invstd
+        if not ctx.needs_input_grad[0]:
+            return None, grad_weight, grad_bias, None, None, None, None
         # dx = weight * invstd * (grad - grad_bias / count - xhat * grad_weight / count)
         #    = a * grad + b * x + (-a * grad_bias / count - b * mean)
         a = weight * invstd
