@@ -453,7 +453,10 @@ def cmd_baseline(args):
     :returns: the exit code
     """
     from pedmtl_ros.baseline import default_patience, describe_boxes, run_baseline
+    from pedmtl_ros.engine import pin_malloc
     from pedmtl_ros.evaluate import format_result
+    from pedmtl_ros.train import TRAIN_MALLOC
+    pin_malloc(**TRAIN_MALLOC)  # the crops' VGG16 maps (51 MB at 16 crops) stay on the heap
     patience = default_patience(args.boxes) if args.patience is None else args.patience or None
     result = run_baseline(args.root, args.out, args.fps, width_divisor=args.vgg_divisor,
                           epochs=args.epochs, patience=patience, seed=args.seed,
