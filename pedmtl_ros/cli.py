@@ -284,9 +284,9 @@ def cmd_train(args):
     :param args: parsed arguments
     :returns: the exit code
     """
-    from pedmtl_ros.engine import pin_malloc
-    from pedmtl_ros.train import train, TRAIN_MALLOC, TrainConfig
-    pin_malloc(**TRAIN_MALLOC)  # before the first batch: its blocks stay on the heap
+    from pedmtl_ros.engine import BATCH_MALLOC, pin_malloc
+    from pedmtl_ros.train import train, TrainConfig
+    pin_malloc(**BATCH_MALLOC)  # before the first batch: its blocks stay on the heap
     config = TrainConfig(mode=args.mode, preset=args.config, fps=args.fps,
                          epochs=20 if args.epochs is None else args.epochs,
                          batch_size=args.batch, lr=args.lr, patience=args.patience,
@@ -341,7 +341,9 @@ def cmd_eval(args):
     :param args: parsed arguments
     :returns: the exit code
     """
+    from pedmtl_ros.engine import BATCH_MALLOC, pin_malloc
     from pedmtl_ros.evaluate import evaluate, format_result, parse_layers, to_json, write_roc
+    pin_malloc(**BATCH_MALLOC)  # its batches of frames' largest maps stay on the heap
     layers = parse_layers(args.layer) if args.layer else [None]
     if len(layers) > 1 and (not args.checkpoint or '{layer}' not in args.checkpoint):
         raise ValueError('a layer range needs --checkpoint with a {layer} placeholder')
@@ -453,10 +455,9 @@ def cmd_baseline(args):
     :returns: the exit code
     """
     from pedmtl_ros.baseline import default_patience, describe_boxes, run_baseline
-    from pedmtl_ros.engine import pin_malloc
+    from pedmtl_ros.engine import BATCH_MALLOC, pin_malloc
     from pedmtl_ros.evaluate import format_result
-    from pedmtl_ros.train import TRAIN_MALLOC
-    pin_malloc(**TRAIN_MALLOC)  # the crops' VGG16 maps (51 MB at 16 crops) stay on the heap
+    pin_malloc(**BATCH_MALLOC)  # the crops' VGG16 maps (51 MB at 16 crops) stay on the heap
     patience = default_patience(args.boxes) if args.patience is None else args.patience or None
     result = run_baseline(args.root, args.out, args.fps, width_divisor=args.vgg_divisor,
                           epochs=args.epochs, patience=patience, seed=args.seed,

@@ -1101,6 +1101,14 @@ class StreamingEngine:
         return INTENT_CROSSING if p_cross >= self.intent_threshold else INTENT_NOT_CROSSING
 
 
+# glibc's allocator thresholds for the commands that run batches (train, eval, baseline):
+# under its dynamic regime every block over 32 MiB is mmapped and unmapped again on free, so
+# each batch faults its largest maps in afresh (edge16's first conv over a batch of 8 frames
+# is 59 MB). An elementwise op over such a map took 25-30 ms that way on this project's CPU,
+# and 9-11 ms from the heap
+BATCH_MALLOC = {'mmap_threshold': 1 << 30, 'trim_threshold': 1 << 30}
+
+
 def pin_malloc(libc=None, mmap_threshold=32 << 20, trim_threshold=64 << 20):
     """
     Fix glibc's mmap and trim thresholds, so a process running the engine has one regime.
@@ -1116,8 +1124,8 @@ def pin_malloc(libc=None, mmap_threshold=32 << 20, trim_threshold=64 << 20):
     which reads like growth. Fixed thresholds switch the dynamic adjustment off and keep
     such blocks on the heap from the first frame, so warm-up reaches the high-water mark.
 
-    ``pedmtl train`` calls it too, with thresholds over its largest blocks
-    (:data:`~pedmtl_ros.train.TRAIN_MALLOC`).
+    ``pedmtl train``, ``eval`` and ``baseline`` call it too, with thresholds over their
+    batches' largest blocks (:data:`BATCH_MALLOC`).
 
     :param libc: the C library (``None``: load glibc; a parameter for tests)
     :param mmap_threshold: bytes from which an allocation is mmapped (32 MiB by default)

@@ -48,12 +48,6 @@ import torch
 
 MODES = ('detector', 'auxiliary', 'multitask')
 SCHEDULES = ('constant', 'cosine')
-# glibc's allocator thresholds for training (:func:`~pedmtl_ros.engine.pin_malloc`). Under
-# its dynamic regime every block over 32 MiB is mmapped and unmapped again on free, so each
-# step faults in its largest maps afresh: edge16's first conv over a batch of 8 is 59 MB. An
-# elementwise op over such a map took 25-30 ms that way on this project's CPU and 9-11 ms
-# from the heap
-TRAIN_MALLOC = {'mmap_threshold': 1 << 30, 'trim_threshold': 1 << 30}
 
 
 @dataclass(frozen=True)

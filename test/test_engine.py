@@ -11,10 +11,9 @@ from conftest import needs_bf16, randomize_bn, tiny_config
 import numpy as np
 from pedmtl_ros.config import INTENT_UNKNOWN
 from pedmtl_ros.engine import available_cores, BACKGROUND_NICE, background_thread, \
-    FeatureRing, pin_malloc, RollingWindows, StreamingEngine
+    BATCH_MALLOC, FeatureRing, pin_malloc, RollingWindows, StreamingEngine
 from pedmtl_ros.model.convlstm import ConvLSTMHead
 from pedmtl_ros.model.multitask import MultitaskNet
-from pedmtl_ros.train import TRAIN_MALLOC
 import pytest
 import torch
 
@@ -1087,9 +1086,9 @@ def test_pin_malloc_sets_both_thresholds_or_says_it_could_not():
     assert libc.calls == [(-3, 1 << 20), (-1, 2 << 20)]  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD
     assert pin_malloc(FakeLibc(0)) is False  # glibc refused (a value over its maximum)
     libc = FakeLibc(1)
-    assert pin_malloc(libc, **TRAIN_MALLOC) is True
-    assert [value for _, value in libc.calls] == [TRAIN_MALLOC['mmap_threshold'],
-                                                  TRAIN_MALLOC['trim_threshold']]
+    assert pin_malloc(libc, **BATCH_MALLOC) is True
+    assert [value for _, value in libc.calls] == [BATCH_MALLOC['mmap_threshold'],
+                                                  BATCH_MALLOC['trim_threshold']]
 
 
 @pytest.mark.parametrize('kwargs', [{'mmap_threshold': 4 << 30}, {'trim_threshold': 1 << 31},
