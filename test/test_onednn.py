@@ -1,5 +1,7 @@
 """Convolutions prepacked for oneDNN."""
 
+import types
+
 from pedmtl_ros.model.onednn import bf16_native, bf16_supported, can_pack, PackedConv2d
 import pytest
 import torch
@@ -51,8 +53,12 @@ def test_bf16_supported_follows_onednn_and_gates_bf16_packing(monkeypatch):
         assert bf16_supported() is answer
         assert can_pack('cpu', torch.bfloat16) is answer
         assert can_pack('cpu', torch.float32)  # float32 packs either way
-    monkeypatch.delattr(torch.ops.mkldnn, '_is_mkldnn_bf16_supported')
-    assert bf16_supported() is False  # a torch without the query: no bfloat16 packing
+    # a torch without the query: deleting the attribute is not enough, since torch.ops
+    # namespaces look a registered op up again on the next access (and find it on a CPU with
+    # AVX-512 BF16), so the namespace is replaced by one that has no ops
+    monkeypatch.setattr(torch.ops, 'mkldnn', types.SimpleNamespace())
+    assert bf16_supported() is False
+    assert not can_pack('cpu', torch.bfloat16)
 
 
 def test_bf16_native_needs_amx_or_avx512_bf16(monkeypatch):
