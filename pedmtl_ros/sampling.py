@@ -1,35 +1,45 @@
 """
 Sample a live stream by header stamp so the intention window means what it did in training.
 
-The ConvLSTM saw windows of T frames at the training frame rate. A camera at another rate, a
-bag loop or a dropped stretch would silently change that meaning, so the sampler takes frames
-one training period apart and asks for a buffer reset when the stream breaks: a stamp going
-backwards, a gap over 1.5 periods, or a change of resolution.
+The ConvLSTM saw windows of T frames at the training frame rate. A camera at another rate or a
+bag loop would silently change that meaning, so the sampler takes frames one training period
+apart and asks for a window reset when the stream breaks: a stamp going backwards, a change of
+resolution, or a gap longer than ``max_gap_s``. A shorter gap (a dropped frame, a busy host)
+is bridged: the window goes on with the frames that came, so intention stays known. Filling
+the missed slots with the newest frame instead scored within 0.02 of bridging on the demo bag
+with 10% and 30% of its frames dropped, for extra ConvLSTM steps on an already late frame
+(BENCHMARKS.md, "Dropped frames").
 """
 
 TAKE = 'take'
+BRIDGE = 'bridge'
 SKIP = 'skip'
 RESET = 'reset'
+
+# the default longest gap bridged, in seconds: five frames at PIE's 10 fps
+MAX_GAP_S = 0.5
 
 
 class FrameSampler:
     """Decide, frame by frame, whether to use a frame and whether to reset the window."""
 
-    def __init__(self, fps, tolerance=0.25, max_gap=1.5):
+    def __init__(self, fps, tolerance=0.25, max_gap_s=MAX_GAP_S):
         """
         Create the sampler.
 
         :param fps: the training frame rate
         :param tolerance: fraction of a period a frame may come early and still be taken
-        :param max_gap: periods between taken frames beyond which the window resets
-        :raises ValueError: for a non-positive ``fps`` or bad fractions
+        :param max_gap_s: the longest gap between taken frames, in seconds, that the window
+            bridges; a longer one resets it. A gap of up to 1.5 periods is a late frame, taken
+            whatever this is
+        :raises ValueError: for a non-positive ``fps`` or ``max_gap_s``, or a bad tolerance
         """
-        if not fps > 0 or not 0 <= tolerance < 1 or not max_gap > 1:
-            raise ValueError(f'need fps > 0, 0 <= tolerance < 1, max_gap > 1; got {fps}, '
-                             f'{tolerance}, {max_gap}')
+        if not fps > 0 or not 0 <= tolerance < 1 or not max_gap_s > 0:
+            raise ValueError(f'need fps > 0, 0 <= tolerance < 1, max_gap_s > 0; got {fps}, '
+                             f'{tolerance}, {max_gap_s}')
         self.period = 1.0 / fps
         self.tolerance = tolerance
-        self.max_gap = max_gap
+        self.max_gap_s = max_gap_s
         self.reset()
 
     def reset(self):
@@ -42,8 +52,8 @@ class FrameSampler:
         """
         Tell, without changing state, whether a frame would be taken or reset the window.
 
-        The node's callback uses it to leave frames the rate skips out of the worker's queue,
-        so that only frames the worker could not take count as dropped.
+        The node uses it to leave frames the rate skips out of the worker's queue, so that
+        only frames the worker could not take count as dropped.
 
         :param stamp: the header stamp in seconds
         :returns: ``False`` only when :meth:`decide` would return :data:`SKIP` (ignoring a
@@ -59,8 +69,9 @@ class FrameSampler:
 
         :param stamp: the header stamp in seconds
         :param size: ``(height, width)`` of the frame
-        :returns: ``(decision, reason)``: :data:`TAKE`, :data:`SKIP` or :data:`RESET` (take
-            the frame as the first of a new window), and why, for logs
+        :returns: ``(decision, reason)``: :data:`TAKE`; :data:`BRIDGE` (taken, after a gap of
+            more than 1.5 periods that the window bridges); :data:`SKIP`; or :data:`RESET`
+            (taken as the first of a new window), and why, for logs
         """
         previous_seen, self.last_seen = self.last_seen, stamp
         if self.last_taken is None:
@@ -73,9 +84,12 @@ class FrameSampler:
             self.last_taken, old, self.size = stamp, self.size, size
             return RESET, f'resolution changed from {old} to {size}'
         gap = stamp - self.last_taken
-        if gap > self.max_gap * self.period:
+        if gap > self.max_gap_s and gap > 1.5 * self.period:
             self.last_taken = stamp
-            return RESET, f'gap of {gap:.3f} s (> {self.max_gap} x {self.period:.3f} s)'
+            return RESET, f'gap of {gap:.3f} s (> max_gap_s {self.max_gap_s:g} s)'
+        if gap > 1.5 * self.period:
+            self.last_taken = stamp
+            return BRIDGE, f'gap of {gap:.3f} s bridged'
         if gap >= (1.0 - self.tolerance) * self.period:
             self.last_taken = stamp
             return TAKE, ''

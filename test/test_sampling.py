@@ -1,6 +1,6 @@
 """Stamp-based frame sampling and window resets."""
 
-from pedmtl_ros.sampling import FrameSampler, RESET, SKIP, TAKE
+from pedmtl_ros.sampling import BRIDGE, FrameSampler, MAX_GAP_S, RESET, SKIP, TAKE
 import pytest
 
 
@@ -18,22 +18,45 @@ def test_sampler_takes_every_frame_at_training_rate():
     assert _run([1.0 + i / 10 for i in range(4)]) == [RESET, TAKE, TAKE, TAKE]
 
 
-def test_sampler_resets_on_backwards_stamp_gap_and_resolution():
-    sampler = FrameSampler(10.0)
+def test_sampler_resets_on_backwards_stamp_long_gap_and_resolution():
+    sampler = FrameSampler(10.0, max_gap_s=0.5)
     assert sampler.decide(5.0, (10, 10))[0] == RESET
     assert sampler.decide(5.1, (10, 10))[0] == TAKE
     decision, reason = sampler.decide(4.0, (10, 10))
     assert decision == RESET and 'went back' in reason
-    decision, reason = sampler.decide(4.2, (10, 10))
-    assert decision == RESET and 'gap' in reason  # 0.2 s > 1.5 x 0.1 s
-    assert sampler.decide(4.3, (10, 10))[0] == TAKE
-    decision, reason = sampler.decide(4.4, (20, 10))
+    decision, reason = sampler.decide(4.6, (10, 10))
+    assert decision == RESET and reason == 'gap of 0.600 s (> max_gap_s 0.5 s)'
+    assert sampler.decide(4.7, (10, 10))[0] == TAKE
+    decision, reason = sampler.decide(4.8, (20, 10))
     assert decision == RESET and 'resolution' in reason
+
+
+def test_sampler_bridges_gaps_up_to_max_gap_s():
+    # 10 fps: a frame 0.15 s late is late, not a gap; 0.2 s to 0.5 s are bridged; 0.51 resets
+    sampler = FrameSampler(10.0, max_gap_s=0.5)
+    stamps = [1.0, 1.15, 1.35, 1.85, 1.95, 2.46]
+    decisions = [sampler.decide(s, (4, 4)) for s in stamps]
+    assert [d for d, _ in decisions] == [RESET, TAKE, BRIDGE, BRIDGE, TAKE, RESET]
+    assert decisions[2][1] == 'gap of 0.200 s bridged'
+    assert decisions[3][1] == 'gap of 0.500 s bridged'
+
+
+def test_sampler_with_a_max_gap_under_one_and_a_half_periods_resets_as_before():
+    sampler = FrameSampler(10.0, max_gap_s=0.1)
+    assert [sampler.decide(s, (4, 4))[0] for s in (0.0, 0.14, 0.3)] == [RESET, TAKE, RESET]
+
+
+def test_sampler_default_bridges_half_a_second():
+    assert MAX_GAP_S == 0.5
+    sampler = FrameSampler(10.0)
+    assert [sampler.decide(s, (4, 4))[0] for s in (0.0, 0.5, 1.01)] == [RESET, BRIDGE, RESET]
 
 
 def test_sampler_rejects_bad_rate():
     with pytest.raises(ValueError, match='fps > 0'):
         FrameSampler(0.0)
+    with pytest.raises(ValueError, match='max_gap_s > 0'):
+        FrameSampler(10.0, max_gap_s=0.0)
 
 
 def test_sampler_due_matches_decide_without_changing_state():
