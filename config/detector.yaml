@@ -3,16 +3,18 @@
 #   --params-file install/pedmtl_ros/share/pedmtl_ros/config/detector.yaml
 /**:
   ros__parameters:
+    # configure and activate at startup; false waits for a lifecycle manager
+    autostart: true
     # safetensors checkpoint; empty = the shipped demo weights
     checkpoint: ''
-    # torch device: cpu or cuda
+    # torch device
     device: 'cpu'
-    # camera image topic (compressed adds /compressed)
-    input_topic: '/camera/image_raw'
-    # raw = sensor_msgs/Image, compressed = sensor_msgs/CompressedImage
-    transport: 'raw'
-    # sensor_msgs/CameraInfo for intrinsics; empty = use the fx/fy/cx/cy parameters
-    camera_info_topic: '/camera/camera_info'
+    # camera image topic; the compressed transport adds /compressed
+    input_topic: 'camera/image_raw'
+    # auto = whichever of raw and compressed arrives first
+    transport: 'auto'
+    # sensor_msgs/CameraInfo for intrinsics; empty = the fx/fy/cx/cy parameters
+    camera_info_topic: 'camera/camera_info'
     # input QoS reliability (keep last 10)
     reliability: 'best_effort'
     # minimum detection score
@@ -21,6 +23,8 @@
     nms_threshold: 0.45
     # p_cross at or above which intent is crossing
     intent_threshold: 0.5
+    # longest gap between frames that keeps the intention window; a longer one resets it
+    max_gap_s: 0.5
     # camera height above the ground in metres
     camera_height: 1.27
     # camera pitch in degrees, negative = down (PIE)
@@ -33,15 +37,15 @@
     cx: 960.1025514993675
     # principal point y in pixels at 1920x1080
     cy: 573.5538287373604
-    # frames per second sampled by stamp; 0 = the training rate of the checkpoint (other rates change what the window means)
+    # frames per second taken by stamp; 0 = the checkpoint's training rate
     processing_rate: 0.0
-    # fold batch norm into the convs, run the detector channels-last (on the CPU through oneDNN, its weights prepacked once and the leaky ReLU fused; the startup log gives the count) and the ConvLSTM's convolutions (its cells' and its readout) prepacked the same way (without oneDNN: the ConvLSTM in the layout warm-up timed faster) with each cell's tanh run as a sigmoid, and compute the first ConvLSTM projection of each frame once, and advance the windows under way a step each per frame, in batches, instead of recomputing the frame's window (equal to the reference within 1e-4)
+    # the optimized CPU path (folded, prepacked, rolling windows); equal to the reference within 1e-4
     optimize: true
-    # with optimize: the detector arithmetic, fp32 (the reference) or bf16 (bfloat16, on the matrix units of CPUs with AMX: about 40% less time a frame there; refused at startup where oneDNN has no bfloat16; detections within its rounding)
+    # with optimize: the detector in fp32, or bf16 on CPUs with AMX or AVX-512 BF16
     precision: 'fp32'
-    # with optimize: once a frame is out, run the steps of the windows under way in the background, so a frame waits for one step (the same arithmetic; the work moves into the idle time between frames); a frame that comes while they have long to run runs its trunk beside them, and while frames come back to back the windows roll inline instead
+    # with optimize: advance the windows under way between frames, off the latency path
     lookahead: true
-    # decode a compressed JPEG at 1/2, 1/4 or 1/8 of its size where that still covers the network input (faster for large images; boxes stay in its own pixels)
+    # decode a large JPEG at 1/2, 1/4 or 1/8 where that still covers the network input
     reduced_decode: true
     # largest accepted image width or height
     max_image_side: 8192

@@ -406,6 +406,21 @@ def cmd_demo(args):
     return 0 if summary['frames_out'] else 1
 
 
+def cmd_replay(args):
+    """
+    Run ``pedmtl replay``.
+
+    :param args: parsed arguments
+    :returns: the exit code
+    """
+    from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
+    from pedmtl_ros.replay import format_rows, run_replays
+    loaded = load_checkpoint(args.checkpoint or default_checkpoint())
+    rows = run_replays(args.bag, loaded, args.drop, args.seeds, args.drop_at, args.max_gap_s)
+    print(json.dumps(rows, indent=2) if args.json else format_rows(rows))
+    return 0
+
+
 def cmd_compare(args):
     """
     Run ``pedmtl compare``: two evaluations of the same windows, B - A paired by pedestrian.
@@ -660,6 +675,21 @@ def build_parser():
     demo.add_argument('--rate', type=float, default=1.0, help='playback speed (1.0)')
     demo.add_argument('--quiet', action='store_true', help='print only the summary')
     demo.set_defaults(func=cmd_demo)
+
+    replay = verbs.add_parser('replay', help="a bag through the node's per-frame logic "
+                                             'offline, with frames dropped at random')
+    replay.add_argument('bag', nargs='?', default='bags/pedmtl_demo', help='the bag directory')
+    replay.add_argument('--checkpoint', help='default: the shipped demo weights')
+    replay.add_argument('--drop', type=float, nargs='+', default=[0.0, 0.1, 0.3],
+                        help='fractions of frames dropped (0 0.1 0.3)')
+    replay.add_argument('--drop-at', choices=('bag', 'node'), default='bag',
+                        help='drop images of the bag, or frames due at a busy node (bag)')
+    replay.add_argument('--seeds', type=int, nargs='+', default=[0, 1, 2],
+                        help='random seeds of each fraction (0 1 2)')
+    replay.add_argument('--max-gap-s', type=float,
+                        help="the longest gap the window bridges (the node's default, 0.5)")
+    replay.add_argument('--json', action='store_true', help='print JSON')
+    replay.set_defaults(func=cmd_replay)
 
     soak = verbs.add_parser('soak', help='detector_node on a looped stream: RSS and latency')
     soak.add_argument('bag', nargs='?', default='bags/pedmtl_demo', help='the bag directory')

@@ -33,18 +33,21 @@ def ros_env(domain_id):
     return env
 
 
-def start_node(domain_id, params, log_path):
+def start_node(domain_id, params, log_path, remaps=()):
     """
     Start ``detector_node`` with parameters.
 
     :param domain_id: the ROS domain
     :param params: ``{name: value}`` passed as ``-p name:=value``
     :param log_path: where stdout and stderr go
+    :param remaps: ``FROM:=TO`` remaps passed with ``-r`` (``__ns:=/front`` among them)
     :returns: the ``subprocess.Popen``
     """
     argv = [str(NODE), '--ros-args']
     for name, value in params.items():
         argv += ['-p', f'{name}:={value}']
+    for remap in remaps:
+        argv += ['-r', remap]
     log = open(log_path, 'w')
     return subprocess.Popen(argv, env=ros_env(domain_id), stdout=log, stderr=subprocess.STDOUT)
 
@@ -79,13 +82,15 @@ def stop(process, signum=signal.SIGTERM, timeout=20):
 class Harness:
     """An rclpy node in the test process: publishes images, collects intent clouds."""
 
-    def __init__(self, domain_id, image_topic='/camera/image_raw', image_type=Image):
+    def __init__(self, domain_id, image_topic='/camera/image_raw', image_type=Image,
+                 intent_topic='/pedestrians/intent'):
         """
         Create the node, publisher and subscriber.
 
         :param domain_id: the ROS domain of the node under test
         :param image_topic: where to publish images
         :param image_type: ``Image`` or ``CompressedImage``
+        :param intent_topic: where the node under test publishes its tables
         """
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain_id)
@@ -95,7 +100,7 @@ class Harness:
         qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         self.image_pub = self.node.create_publisher(image_type, image_topic, qos)
         self.clouds = []
-        self.cloud_sub = self.node.create_subscription(PointCloud2, '/pedestrians/intent',
+        self.cloud_sub = self.node.create_subscription(PointCloud2, intent_topic,
                                                        self.clouds.append, 50)
 
     def spin(self, seconds):

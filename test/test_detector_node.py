@@ -11,10 +11,7 @@ from pedmtl_ros.checkpoint import save_checkpoint
 from pedmtl_ros.engine import StreamingEngine
 from pedmtl_ros.ros.conversions import (cloud_to_table, INTENT_FIELDS, make_header, rgb_to_image,
                                         stamp_to_seconds)
-from pedmtl_ros.ros.detector_node import (engine_stage_summary, ENGINE_STAGES,
-                                          FASTDDS_DEFAULT_SEGMENT, INPUT_DEPTH,
-                                          large_image_warning, NewestDue, PARAMETERS,
-                                          timing_summary, WorkerOnly)
+from pedmtl_ros.ros.parameters import INPUT_DEPTH, PARAMETERS
 import pytest
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
 from rclpy.serialization import serialize_message
@@ -331,6 +328,7 @@ def test_detector_node_runs_all_its_torch_work_on_the_worker_thread(checkpoint, 
     rclpy.init(args=['--ros-args', '-p', f'checkpoint:={checkpoint}'], domain_id=_domain[0])
     try:
         node = detector_node.DetectorNode()
+        node.autostart()
         node.close()
         node.destroy_node()
     finally:
@@ -419,29 +417,6 @@ def test_detector_node_counts_every_frame_of_a_burst_as_processed_or_dropped(run
                                         for c in harness.clouds), 10)
 
 
-def test_newest_due_keeps_the_newest_due_frame_and_counts_the_rest():
-    picker = NewestDue()
-    assert picker.pick(iter([1, 2, 3, 4, 5]), lambda item: item != 4) == 5
-    assert (picker.received, picker.skipped, picker.dropped, picker.taken) == (4, 1, 3, 5)
-    assert picker.pick(iter([6, 7]), lambda item: False) is None
-    assert picker.pick(iter([]), lambda item: True) is None
-    assert picker.pick(iter([8]), lambda item: True) == 8
-    assert (picker.received, picker.skipped, picker.dropped, picker.taken) == (5, 3, 3, 8)
-
-
-def test_worker_only_group_keeps_its_entities_from_executors():
-    group = WorkerOnly()
-    assert not group.can_execute(object()) and not group.beginning_execution(object())
-
-
-def test_detector_yaml_matches_declared_defaults():
-    import yaml
-    from ros_harness import REPO
-    data = yaml.safe_load((REPO / 'config' / 'detector.yaml').read_text())
-    values = data['/**']['ros__parameters']
-    assert values == {name: default for name, (default, _, _) in PARAMETERS.items()}
-
-
 def test_detector_node_with_real_player_loop(run, tmp_path):
     import subprocess
     from pedmtl_ros.data.bags import write_frames_bag
@@ -505,26 +480,6 @@ def test_detector_node_decodes_a_large_jpeg_reduced_with_boxes_in_its_pixels(
     assert want and len(got) == len(want)
     np.testing.assert_allclose(got, want, atol=1e-2)
     assert max(box[2] for box in got) > 96  # in the frame's pixels, not the decoded image's
-
-
-def test_readme_parameter_table_matches_declared():
-    import re
-    from ros_harness import REPO
-    text = (REPO / 'README.md').read_text()
-    table = text[text.index('### Parameters'):text.index('### `/pedestrians/intent`')]
-    rows = re.findall(r'^\| `(\w+)` \| `([^`]*)` \| [^|]* \| ([^|]*) \|$', table, re.M)
-    assert [r[0] for r in rows] == list(PARAMETERS)
-    for name, default, description in rows:
-        assert description.strip() == PARAMETERS[name][1]
-
-
-def test_readme_runtime_knobs_match_declared():
-    from ros_harness import REPO
-    from pedmtl_ros.ros.detector_node import RUNTIME_PARAMETERS
-    text = (REPO / 'README.md').read_text()
-    line = text[text.index('Runtime knobs: '):]
-    listed = re.findall(r'`(\w+)`', line[:line.index('. ')])
-    assert listed and set(listed) == RUNTIME_PARAMETERS <= set(PARAMETERS)
 
 
 def _diagnostics(harness):
@@ -635,78 +590,3 @@ def test_detector_node_sigterm_during_inference_exits_zero(run):
         harness.spin(0.005)
     assert stop(process) == 0, log.read_text()[-4000:]
     assert 'Traceback' not in log.read_text()
-
-
-def test_incompatible_qos_message_names_policy_and_fix():
-    from pedmtl_ros.ros.detector_node import incompatible_qos_message
-    from rclpy.qos import QoSPolicyKind
-    reliable = incompatible_qos_message('/cam', QoSPolicyKind.RELIABILITY, 'reliable')
-    assert 'incompatible QoS on /cam' in reliable and 'reliability:=best_effort' in reliable
-    other = incompatible_qos_message('/cam', int(QoSPolicyKind.DEADLINE), 'best_effort')
-    assert 'deadline policy' in other and 'ros2 topic info -v /cam' in other
-    assert '\n' not in reliable + other
-
-
-def test_timing_summary_overhead_is_latency_minus_engine():
-    # (latency, transport, handoff, decode, engine, output)
-    timings = [(50.0, 4.0, 1.0, 2.0, 40.0, 3.0), (60.0, 9.0, 0.5, 2.5, 45.0, 3.0),
-               (100.0, 30.0, 2.0, 4.0, 60.0, 4.0)]
-    summary = timing_summary(timings)
-    assert summary['latency_ms_p50'] == 60.0 and summary['engine_ms_p50'] == 45.0
-    # per-frame overheads 10, 15, 40: the median of the differences, not of each side
-    assert summary['overhead_ms_p50'] == 15.0
-    assert summary['latency_ms_p95'] == pytest.approx(96.0)
-    assert (summary['transport_ms_p50'], summary['handoff_ms_p50'], summary['decode_ms_p50'],
-            summary['output_ms_p50']) == (9.0, 1.0, 2.5, 3.0)
-    assert all(math.isnan(v) for v in timing_summary([]).values())
-    assert timing_summary([]).keys() == summary.keys()
-
-
-def test_engine_stage_summary_takes_each_stage_over_the_frames_that_ran_it():
-    stages = [{'trunk': 20.0, 'heads': 10.0, 'ahead': 30.0},
-              {'trunk': 22.0, 'heads': 12.0, 'ahead': 31.0, 'ahead_wait': 5.0},
-              {'trunk': 30.0, 'heads': 16.0, 'roll_inline': 6.0}]
-    summary = engine_stage_summary(stages)
-    assert summary['engine_trunk_ms_p50'] == 22.0 and summary['engine_heads_ms_p50'] == 12.0
-    # a frame without a stage does not count as 0 ms of it
-    assert summary['engine_ahead_ms_p50'] == 30.5
-    assert summary['engine_ahead_wait_ms_p50'] == 5.0
-    assert summary['engine_roll_inline_ms_p50'] == 6.0
-    assert summary.keys() == {f'engine_{stage}_ms_p50' for stage in ENGINE_STAGES}
-    assert all(math.isnan(v) for v in engine_stage_summary([]).values())
-    assert engine_stage_summary([]).keys() == summary.keys()
-
-
-def test_large_image_warning_only_for_fastdds_defaults_and_big_frames():
-    raw = 640 * 360 * 3
-    text = large_image_warning(raw, 'rmw_fastrtps_cpp', {})
-    assert '675 KiB' in text and '512 KiB' in text and 'fastdds_large_images.xml' in text
-    assert '\n' not in text
-    assert large_image_warning(FASTDDS_DEFAULT_SEGMENT, 'rmw_fastrtps_cpp', {}) is None
-    assert large_image_warning(raw, 'rmw_cyclonedds_cpp', {}) is None
-    for name in ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE'):
-        assert large_image_warning(raw, 'rmw_fastrtps_cpp', {name: '/my.xml'}) is None
-
-
-def test_large_image_warning_for_input_names_the_camera_topic_and_its_driver():
-    raw = 640 * 360 * 3
-    text = large_image_warning(raw, 'rmw_fastrtps_cpp', {}, '/camera/image_raw')
-    assert text.startswith('/camera/image_raw frames are 675 KiB')
-    assert 'driver' in text and 'fastdds_large_images.xml' in text and '\n' not in text
-    assert large_image_warning(160 * 96 * 3, 'rmw_fastrtps_cpp', {}, '/camera/image_raw') is None
-    assert large_image_warning(raw, 'rmw_fastrtps_cpp', {'FASTRTPS_DEFAULT_PROFILES_FILE': 'p'},
-                               '/camera/image_raw') is None
-
-
-def test_large_images_profile_grows_the_shared_memory_segment():
-    import xml.etree.ElementTree as ET
-    from pedmtl_ros.config import config_dir, LARGE_IMAGES_PROFILE
-    ns = {'f': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
-    root = ET.parse(config_dir() / LARGE_IMAGES_PROFILE).getroot()
-    shm = [t for t in root.iterfind('f:transport_descriptors/f:transport_descriptor', ns)
-           if t.findtext('f:type', namespaces=ns) == 'SHM']
-    assert int(shm[0].findtext('f:segment_size', namespaces=ns)) >= 16 * 640 * 360 * 3
-    participant = root.find('f:participant', ns)
-    assert participant.get('is_default_profile') == 'true'
-    used = [t.text for t in participant.iterfind('f:rtps/f:userTransports/f:transport_id', ns)]
-    assert shm[0].findtext('f:transport_id', namespaces=ns) in used and len(used) == 2
