@@ -590,3 +590,146 @@ def test_detector_node_sigterm_during_inference_exits_zero(run):
         harness.spin(0.005)
     assert stop(process) == 0, log.read_text()[-4000:]
     assert 'Traceback' not in log.read_text()
+
+
+def _jpeg(stamp, seed=0):
+    import cv2
+    from sensor_msgs.msg import CompressedImage
+    data = cv2.imencode('.jpg', _image(seed)[..., ::-1])[1].tobytes()
+    return CompressedImage(header=make_header(stamp, 'camera'), format='jpeg', data=data)
+
+
+def _started(tmp_path, params, remaps=(), **harness_args):
+    # a node and a harness on a fresh domain; the caller stops both
+    _domain[0] += 1
+    log = tmp_path / 'node.log'
+    values = {'reliability': 'reliable', 'conf_threshold': 0.1, 'warn_throttle_s': 0.0}
+    values.update(params)
+    process = start_node(_domain[0], values, log, remaps)
+    return process, Harness(_domain[0], **harness_args), log
+
+
+def test_detector_node_takes_the_demo_bags_compressed_images_with_the_defaults(
+        tmp_path, checkpoint):
+    from sensor_msgs.msg import CompressedImage
+    process, harness, log = _started(tmp_path, {'checkpoint': checkpoint},
+                                     image_topic='/camera/image_raw/compressed',
+                                     image_type=CompressedImage)
+    try:
+        assert harness.wait_connected(process), log.read_text()
+        assert harness.prime(_jpeg), log.read_text()
+        stamps = [50.0 + i / FPS for i in range(SEQ)]
+        for stamp in stamps:
+            harness.image_pub.publish(_jpeg(stamp))
+            harness.spin(0.15)
+        assert harness.wait_for(lambda: len(harness.clouds) >= SEQ, 20), log.read_text()
+        assert len(cloud_to_table(harness.clouds[-1])) > 0
+        assert 'transport auto: taking compressed images from /camera/image_raw/compressed' \
+            in log.read_text()
+        # the raw subscription is gone once compressed images came
+        raw = harness.node.count_subscribers('/camera/image_raw')
+        assert harness.wait_for(lambda: harness.node.count_subscribers('/camera/image_raw') == 0,
+                                10), raw
+    finally:
+        assert stop(process) == 0, log.read_text()
+        harness.close()
+
+
+def test_detector_node_in_a_namespace_moves_its_topics_but_not_diagnostics(tmp_path, checkpoint):
+    process, harness, log = _started(tmp_path, {'checkpoint': checkpoint}, ['__ns:=/front'],
+                                     image_topic='/front/camera/image_raw',
+                                     intent_topic='/front/pedestrians/intent')
+    try:
+        diagnostics = _diagnostics(harness)
+        assert harness.wait_connected(process), log.read_text()
+        assert harness.prime(lambda t: rgb_to_image(_image(0), make_header(t, 'camera'))), \
+            log.read_text()
+        _send(harness, [60.0, 60.1])
+        text = log.read_text()
+        assert 'input /front/camera/image_raw (raw), /front/camera/image_raw/compressed ' \
+               '(compressed), reliable; output /front/pedestrians/intent, ' \
+               '/front/pedestrians/image_annotated, /front/pedestrians/markers' in text, text
+        assert harness.node.count_publishers('/pedestrians/intent') == 0
+        assert harness.wait_for(lambda: diagnostics, 10)
+    finally:
+        assert stop(process) == 0, log.read_text()
+        harness.close()
+
+
+@pytest.mark.parametrize('param,line', [
+    ('transport:=foo', "parameter transport: 'foo' is not one of auto, raw, compressed"),
+    ('reliability:=RELIABLE',
+     "parameter reliability: 'RELIABLE' is not one of best_effort, reliable")])
+def test_detector_node_refuses_an_unknown_choice_with_one_line(param, line):
+    _domain[0] += 1
+    assert _startup_failure(_domain[0], param) == (2, [f'detector_node: error: {line}'])
+
+
+def _change_state(harness, transition):
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+    request = ChangeState.Request(transition=Transition(
+        id=getattr(Transition, f'TRANSITION_{transition.upper()}')))
+    return _call(harness, ChangeState, '/detector_node/change_state', request).success
+
+
+def _state(harness):
+    from lifecycle_msgs.srv import GetState
+    return _call(harness, GetState, '/detector_node/get_state',
+                 GetState.Request()).current_state.label
+
+
+def test_detector_node_lifecycle_configure_activate_deactivate_cleanup(tmp_path, checkpoint):
+    process, harness, log = _started(tmp_path, {'checkpoint': checkpoint, 'autostart': False})
+    try:
+        assert _state(harness) == 'unconfigured'
+        assert harness.image_pub.get_subscription_count() == 0
+        assert _change_state(harness, 'configure') and _state(harness) == 'inactive'
+        assert 'engine warm in' in log.read_text()
+        assert harness.image_pub.get_subscription_count() == 0  # inactive: not subscribed
+        assert _change_state(harness, 'activate') and _state(harness) == 'active'
+        assert harness.wait_connected(process), log.read_text()
+        assert harness.prime(lambda t: rgb_to_image(_image(0), make_header(t, 'camera')))
+        _send(harness, [70.0 + i / FPS for i in range(SEQ)])
+        assert (cloud_to_table(harness.clouds[-1])['intent'] != 255).all()
+        # inactive: unsubscribed, and images sent now come back as nothing
+        assert _change_state(harness, 'deactivate') and _state(harness) == 'inactive'
+        assert harness.wait_for(lambda: harness.image_pub.get_subscription_count() == 0, 10)
+        harness.clouds.clear()
+        harness.image_pub.publish(rgb_to_image(_image(1), make_header(80.0, 'camera')))
+        harness.spin(1.0)
+        assert harness.clouds == []
+        # active again: a new window, so intent is unknown until it refills
+        assert _change_state(harness, 'activate')
+        assert harness.wait_for(lambda: harness.image_pub.get_subscription_count() > 0, 10)
+        harness.spin(0.5)
+        _send(harness, [80.1 + i / FPS for i in range(SEQ)])
+        intents = _intents(harness.clouds[-SEQ:])
+        assert (intents[0] == 255).all() and (intents[-1] != 255).all()
+        # cleanup frees the model and the publishers; configure builds them again
+        assert _change_state(harness, 'deactivate') and _change_state(harness, 'cleanup')
+        assert _state(harness) == 'unconfigured'
+        assert harness.wait_for(lambda: harness.cloud_sub.get_publisher_count() == 0, 10)
+        assert _change_state(harness, 'configure') and _state(harness) == 'inactive'
+    finally:
+        assert stop(process) == 0, log.read_text()[-4000:]
+        harness.close()
+    assert 'Traceback' not in log.read_text()
+
+
+def test_detector_node_bridges_a_short_gap_and_counts_it(run):
+    _, harness, log = run()
+    diagnostics = _diagnostics(harness)
+    stamps = [90.0 + i / FPS for i in range(SEQ)]
+    stamps += [stamps[-1] + 0.3 + i / FPS for i in range(3)]  # two frames missed
+    _send(harness, stamps)
+    intents = _intents(harness.clouds)
+    assert all((t != 255).all() for t in intents[SEQ - 1:]), intents
+    assert 'gap of 0.3' not in log.read_text()
+
+    def bridged():
+        values = [{kv.key: kv.value for kv in s.values} for d in diagnostics for s in d.status]
+        return values and int(values[-1]['gaps_bridged']) >= 1 and values[-1]
+
+    assert harness.wait_for(bridged, 10)
+    assert int(bridged()['frames_with_unknown_intent']) >= SEQ - 1
