@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.requirements-stamp
 BUILD_STAMP := install/.colcon-stamp
-SOURCES := $(shell find pedmtl_ros config resource -type f -not -name '*.pyc' 2>/dev/null) \
+SOURCES := $(shell find pedmtl_ros config resource launch bags -type f -not -name '*.pyc' 2>/dev/null) \
 	setup.py setup.cfg package.xml
 
 # the venv is an ament prefix (message packages, rclpy); so is the colcon install

@@ -1,12 +1,16 @@
 """Bags: synth -> bag -> read back, the real PIE clip, atomic writes, bad inputs."""
 
-from conftest import shared_file
+import struct
+
+from conftest import REPO, shared_file
 import cv2
 import numpy as np
 from pedmtl_ros.data import bags, pie
 from pedmtl_ros.data.synthetic import generate, SynthConfig
 from pedmtl_ros.errors import InputError
 import pytest
+
+DEMO_BAG = REPO / 'bags' / 'pedmtl_demo'
 
 
 @pytest.fixture(scope='module')
@@ -71,7 +75,7 @@ def test_bag_compressed_decodes_and_reads_with_mcap(tmp_path, mini):
                       progress=False)
     messages = bags.read_bag(out, topics=[bags.COMPRESSED_TOPIC])
     assert len(messages) == 10
-    assert messages[0][1] == int(round(5 / 30 * 1e9))
+    assert messages[0][1] == bags.BAG_EPOCH_S * 10**9 + round(5e9 / 30)
     jpeg = cv2.imdecode(np.asarray(messages[0][2].data, np.uint8), cv2.IMREAD_COLOR)
     assert jpeg.shape == (360, 640, 3) and messages[0][2].format == 'jpeg'
     with open(out / 'jpeg_bag.mcap', 'rb') as handle:
@@ -166,3 +170,50 @@ def test_bag_sigkill_mid_write_leaves_no_bag_and_rerun_succeeds(tmp_path, mini):
     assert not out.exists()
     assert subprocess.run(command, cwd=REPO, timeout=120).returncode == 0
     assert (out / 'metadata.yaml').is_file() and bags.read_bag(out)
+
+
+# the /pedestrians/intent layout, written out by hand: (name, offset, PointField datatype)
+# with FLOAT32 = 7, UINT8 = 2, INT32 = 5; 44 bytes a row, little-endian, 3 bytes of padding
+PINNED_FIELDS = [('x', 0, 7), ('y', 4, 7), ('z', 8, 7), ('u_min', 12, 7), ('v_min', 16, 7),
+                 ('u_max', 20, 7), ('v_max', 24, 7), ('score', 28, 7), ('p_cross', 32, 7),
+                 ('intent', 36, 2), ('track_id', 40, 5)]
+PINNED_ROW = struct.Struct('<9fB3xi')
+
+
+def test_demo_bag_is_a_jazzy_bag_stamped_at_the_epoch_with_offered_qos():
+    import yaml
+    meta = yaml.safe_load((DEMO_BAG / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert meta['ros_distro'] == 'jazzy' and meta['storage_identifier'] == 'mcap'
+    assert meta['starting_time']['nanoseconds_since_epoch'] == 1_767_225_600 * 10**9
+    topics = {t['topic_metadata']['name']: t['topic_metadata']
+              for t in meta['topics_with_message_count']}
+    assert set(topics) == {bags.COMPRESSED_TOPIC, bags.INFO_TOPIC, bags.TRUTH_TOPIC}
+    for topic in topics.values():
+        (qos,) = topic['offered_qos_profiles']
+        assert (qos['reliability'], qos['durability'], qos['history'], qos['depth']) == (
+            'reliable', 'volatile', 'keep_last', 10)
+
+
+def test_demo_bag_truth_clouds_decode_with_the_pinned_layout():
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import get_typestore, Stores
+    store = get_typestore(Stores.ROS2_JAZZY)
+    rows = clouds = 0
+    with Reader(DEMO_BAG) as reader:
+        truth = [c for c in reader.connections if c.topic == bags.TRUTH_TOPIC]
+        for connection, timestamp, raw in reader.messages(connections=truth):
+            cloud = store.deserialize_cdr(raw, connection.msgtype)
+            assert [(f.name, f.offset, f.datatype, f.count) for f in cloud.fields] == \
+                [field + (1,) for field in PINNED_FIELDS]
+            assert (cloud.point_step, cloud.height, cloud.is_bigendian) == (44, 1, False)
+            assert cloud.row_step == 44 * cloud.width == len(cloud.data)
+            assert cloud.header.stamp.sec * 10**9 + cloud.header.stamp.nanosec == timestamp
+            for values in PINNED_ROW.iter_unpack(bytes(cloud.data)):
+                x, y, z, u1, v1, u2, v2, score, p_cross, intent, track_id = values
+                assert u1 < u2 and v1 < v2 and 0 <= u1 and u2 <= 640 and v2 <= 360
+                assert score == 1.0 and 1 <= track_id <= 7  # the bag's seven pedestrians
+                assert intent in (0, 1, 255) and (intent == 255) == (p_cross != p_cross)
+                assert z > 0 or z != z  # in front of the camera, or no ground point
+                rows += 1
+            clouds += 1
+    assert clouds == 300 and rows > 300

@@ -433,8 +433,9 @@ def test_detector_node_with_real_player_loop(run, tmp_path):
     finally:
         assert stop(player, signal.SIGINT) is not None, 'pedmtl play ignored SIGINT for 20 s'
     stamps = [stamp_to_seconds(c.header.stamp) for c in harness.clouds]
+    from pedmtl_ros.data.bags import BAG_EPOCH_S
     bag_stamps = {round(i / 30, 6) for i in range(15)}
-    assert {round(s, 6) for s in stamps} <= bag_stamps
+    assert {round(s - BAG_EPOCH_S, 6) for s in stamps} <= bag_stamps
     back = [i for i in range(1, len(stamps)) if stamps[i] < stamps[i - 1]]
     assert back, stamps
     for i in back:

@@ -69,10 +69,11 @@ def test_play_publishes_every_image_with_recorded_stamps(bag):
     assert code == 0, output
     assert 'played 24 messages' in output  # 12 images and 12 camera infos
     assert len(infos) == 12
-    stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in images]
+    stamps = [(m.header.stamp.sec - bags.BAG_EPOCH_S) + m.header.stamp.nanosec * 1e-9
+              for m in images]
     assert stamps == pytest.approx([i / 30 for i in range(12)], abs=1e-6)
     assert [int(np.asarray(m.data)[0]) for m in images] == [i * 10 for i in range(12)]
-    clock_times = [c.clock.sec + c.clock.nanosec * 1e-9 for c in clocks]
+    clock_times = [(c.clock.sec - bags.BAG_EPOCH_S) + c.clock.nanosec * 1e-9 for c in clocks]
     assert clock_times and max(clock_times) == pytest.approx(11 / 30, abs=1e-6)
     assert clock_times == sorted(clock_times)
 

@@ -12,7 +12,10 @@ The writer uses ``rosbags``, so it needs no ROS install, and the bags play with
   ``intent`` the PIE label (255 for pedestrians without intention attributes) and a
   ``track_id`` per PIE pedestrian id (the bag's ``pie_track_ids`` custom data maps them).
 
-Header stamps are the frame times: ``frame / 30`` seconds. A bag is written to a temporary
+Header stamps and log times are the frame times, ``BAG_EPOCH_S + frame / 30`` seconds: a
+realistic epoch, so that latencies against the wall clock read as they would on a robot.
+``metadata.yaml`` says ``ros_distro: jazzy`` and records each topic's offered QoS (reliable,
+keep last 10, volatile), which ``ros2 bag play`` offers again. A bag is written to a temporary
 directory and renamed on success, so an interrupted run leaves no complete-looking bag.
 """
 
@@ -37,6 +40,12 @@ COMPRESSED_TOPIC = '/camera/image_raw/compressed'
 INFO_TOPIC = '/camera/camera_info'
 TRUTH_TOPIC = '/pie/ground_truth'
 FRAME_ID = 'camera_optical_frame'
+# the stamp of frame 0: 2026-01-01T00:00:00Z
+BAG_EPOCH_S = 1_767_225_600
+ROS_DISTRO = 'jazzy'
+# the QoS each topic is recorded as offered with, as ros2 bag record writes it
+OFFERED_QOS = {'history': 'KEEP_LAST', 'depth': 10, 'reliability': 'RELIABLE',
+               'durability': 'VOLATILE', 'liveliness': 'AUTOMATIC'}
 
 
 def _typestore():
@@ -44,8 +53,25 @@ def _typestore():
     return get_typestore(Stores.ROS2_JAZZY)
 
 
-def _header(store, seconds):
-    nanos = int(round(seconds * 1e9))
+def _offered_qos():
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+    infinite = QosTime(sec=9223372036, nsec=854775807)  # rmw's "infinite" duration
+    return [Qos(QosHistory[OFFERED_QOS['history']], OFFERED_QOS['depth'],
+                QosReliability[OFFERED_QOS['reliability']],
+                QosDurability[OFFERED_QOS['durability']], infinite, infinite,
+                QosLiveliness[OFFERED_QOS['liveliness']], infinite, False)]
+
+
+def _set_distro(metadata_path):
+    # rosbags writes ros_distro: rosbags; ros2 bag record writes the distro it runs on
+    text = metadata_path.read_text()
+    if text.count('ros_distro: rosbags\n') != 1:
+        raise InputError(str(metadata_path), 'no ros_distro line where rosbags writes one')
+    metadata_path.write_text(text.replace('ros_distro: rosbags\n', f'ros_distro: {ROS_DISTRO}\n'))
+
+
+def _header(store, nanos):
     time_type = store.types['builtin_interfaces/msg/Time']
     header_type = store.types['std_msgs/msg/Header']
     return header_type(stamp=time_type(sec=nanos // 10**9, nanosec=nanos % 10**9),
@@ -113,7 +139,8 @@ def _cloud(store, header, table):
 
 
 def write_frames_bag(out, frames, compressed=False, truth=None, calibration=PIE_CALIBRATION,
-                     custom=None, fps=pie.FPS, first_frame=0, progress=True):
+                     custom=None, fps=pie.FPS, first_frame=0, progress=True,
+                     epoch_s=BAG_EPOCH_S):
     """
     Write a bag from RGB frames, atomically.
 
@@ -123,9 +150,10 @@ def write_frames_bag(out, frames, compressed=False, truth=None, calibration=PIE_
     :param truth: a callable ``frame_index -> table`` for ``/pie/ground_truth``, or ``None``
     :param calibration: the camera calibration for ``/camera/camera_info``
     :param custom: ``{key: str}`` custom data for ``metadata.yaml``
-    :param fps: the frame rate; stamps are ``frame_index / fps``
+    :param fps: the frame rate; stamps are ``epoch_s + frame_index / fps``
     :param first_frame: the index of the first frame (for stamps)
     :param progress: draw a progress bar on stderr
+    :param epoch_s: the stamp of frame 0 in seconds (:data:`BAG_EPOCH_S`)
     :returns: the number of frames written
     :raises InputError: when ``out`` exists or no frame was given
     """
@@ -142,22 +170,25 @@ def write_frames_bag(out, frames, compressed=False, truth=None, calibration=PIE_
     bar = Progress(f'bag {out.name}', 0) if progress else None
     try:
         with Writer(bag_dir, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+            qos = _offered_qos()
             if compressed:
                 image_conn = writer.add_connection(COMPRESSED_TOPIC,
                                                    'sensor_msgs/msg/CompressedImage',
-                                                   typestore=store)
+                                                   typestore=store, offered_qos_profiles=qos)
             else:
                 image_conn = writer.add_connection(IMAGE_TOPIC, 'sensor_msgs/msg/Image',
-                                                   typestore=store)
+                                                   typestore=store, offered_qos_profiles=qos)
             info_conn = writer.add_connection(INFO_TOPIC, 'sensor_msgs/msg/CameraInfo',
-                                              typestore=store)
+                                              typestore=store, offered_qos_profiles=qos)
             truth_conn = writer.add_connection(TRUTH_TOPIC, 'sensor_msgs/msg/PointCloud2',
-                                               typestore=store) if truth else None
+                                               typestore=store,
+                                               offered_qos_profiles=qos) if truth else None
             for key, value in (custom or {}).items():
                 writer.set_custom_data(key, value)
             for offset, rgb in enumerate(frames):
                 index = first_frame + offset
-                header, nanos = _header(store, index / fps)
+                nanos = epoch_s * 10**9 + round(index * 1e9 / fps)
+                header, nanos = _header(store, nanos)
                 bgr = resize_frame(np.ascontiguousarray(rgb[..., ::-1]), BAG_SIZE)
                 if compressed:
                     ok, jpeg = cv2.imencode('.jpg', bgr, [cv2.IMWRITE_JPEG_QUALITY, 90])
@@ -180,6 +211,7 @@ def write_frames_bag(out, frames, compressed=False, truth=None, calibration=PIE_
                     bar.update()
             if count == 0:
                 raise InputError(str(out), 'no frames to write')
+        _set_distro(bag_dir / 'metadata.yaml')
         os.replace(bag_dir, out)
     except WriterError as exc:
         raise InputError(str(out), f'cannot write bag ({exc})') from None
