@@ -50,9 +50,10 @@ def test_demo_summarize_counts_matches_and_intention():
 
 
 def test_demo_summarize_lists_each_frame_latency_and_the_slowest():
-    outputs = {t: (intent_table(0), 10.0 + t + delay)
+    # stamps in nanoseconds, one a second
+    outputs = {t * 10**9: (intent_table(0), 10.0 + t + delay)
                for t, delay in zip(range(8), [0.05, 0.06, 0.9, 0.05, 0.3, 0.05, 0.05, 0.07])}
-    sent = {float(t): 10.0 + t for t in range(8)}
+    sent = {t * 10**9: 10.0 + t for t in range(8)}
     summary = summarize(outputs, {}, sent, {})
     assert [round(ms) for _, ms in summary['latency_ms_per_frame']] == \
         [50, 60, 900, 50, 300, 50, 50, 70]

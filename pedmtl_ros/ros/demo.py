@@ -23,9 +23,10 @@ import numpy as np
 from pedmtl_ros.config import config_dir, dds_profile_set, LARGE_IMAGES_PROFILE
 from pedmtl_ros.data.bags import read_bag, table_from_cloud, TRUTH_TOPIC
 from pedmtl_ros.errors import InputError
-from pedmtl_ros.ros.conversions import cloud_to_table, image_to_rgb, stamp_to_seconds
+from pedmtl_ros.replay import match_truth
+from pedmtl_ros.ros.conversions import cloud_to_table, image_to_rgb
 from pedmtl_ros.ros.player import message_class
-from pedmtl_ros.tracking import count_id_switches, iou_matrix
+from pedmtl_ros.tracking import count_id_switches
 import rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, PointCloud2
@@ -122,13 +123,13 @@ def summarize(outputs, truth, sent, diagnostics):
     """
     Score the node's outputs against the bag's ground truth.
 
-    :param outputs: ``{stamp: (table, receive_wall_time)}``
-    :param truth: ``{stamp: table}`` from ``/pie/ground_truth``
-    :param sent: ``{stamp: publish_wall_time}`` of the images
+    :param outputs: ``{stamp_ns: (table, receive_wall_time)}``
+    :param truth: ``{stamp_ns: table}`` from ``/pie/ground_truth``
+    :param sent: ``{stamp_ns: publish_wall_time}`` of the images
     :param diagnostics: the last ``{key: value}`` of the node's diagnostics
     :returns: a JSON-ready dict; ``latency_ms_per_frame`` lists ``[stamp, ms]`` of every
-        output frame in stamp order, ``slowest_frames`` the five slowest of them with their
-        position among the outputs
+        output frame in stamp order (stamps in seconds), ``slowest_frames`` the five slowest
+        of them with their position among the outputs
     """
     detections = matched = correct = known = 0
     id_pairs = []
@@ -137,21 +138,11 @@ def summarize(outputs, truth, sent, diagnostics):
     for stamp, (table, received) in sorted(outputs.items()):
         if stamp in sent:
             latencies.append((received - sent[stamp]) * 1e3)
-            per_frame.append([stamp, latencies[-1]])
+            per_frame.append([stamp * 1e-9, latencies[-1]])
         detections += len(table)
         gt = truth.get(stamp)
-        if gt is None or not len(table) or not len(gt):
-            id_pairs.append([])
-            continue
-        iou = iou_matrix(np.stack([table[k] for k in ('u_min', 'v_min', 'u_max', 'v_max')], 1),
-                         np.stack([gt[k] for k in ('u_min', 'v_min', 'u_max', 'v_max')], 1))
         pairs = []
-        used = set()
-        for d in np.argsort(-iou.max(axis=1)):
-            g = int(np.argmax(iou[d]))
-            if iou[d, g] < 0.5 or g in used:
-                continue
-            used.add(g)
+        for d, g in ([] if gt is None else match_truth(table, gt)):
             matched += 1
             pairs.append((int(gt['track_id'][g]), int(table['track_id'][d])))
             if table['intent'][d] != 255 and gt['intent'][g] != 255:
@@ -202,12 +193,11 @@ def run_demo(bag, out_dir, checkpoint=None, rate=1.0, quiet=False, startup_s=90.
     truth = {}
     for topic, _, msg in messages:
         if topic == TRUTH_TOPIC:
-            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-            truth[round(stamp, 6)] = table_from_cloud(msg)
+            truth[msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec] = \
+                table_from_cloud(msg)
     image_topic = next(t for t in types if t.startswith('/camera/image_raw'))
-    compressed = image_topic.endswith('/compressed')
     domain = int(os.environ.get('ROS_DOMAIN_ID', '0'))
-    params = {'transport': 'compressed' if compressed else 'raw', 'reliability': 'reliable'}
+    params = {'reliability': 'reliable'}  # the default transport takes either
     if checkpoint:
         params['checkpoint'] = checkpoint
     node, node_log = launch_node(params, node_environment(os.environ))
@@ -219,12 +209,13 @@ def run_demo(bag, out_dir, checkpoint=None, rate=1.0, quiet=False, startup_s=90.
     outputs, frames, diagnostics = {}, [], {}
 
     def on_intent(msg):
-        stamp = round(stamp_to_seconds(msg.header.stamp), 6)
+        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
         table = cloud_to_table(msg)
         outputs[stamp] = (table, time.monotonic())
         if not quiet:
             rows = ', '.join(_row_text(r) for r in table)
-            print(f't={stamp:6.3f}s {len(table)} pedestrians' + (f': {rows}' if rows else ''))
+            print(f't={(stamp - raw[0][1]) * 1e-9:6.3f}s {len(table)} pedestrians' +
+                  (f': {rows}' if rows else ''))
 
     def on_diagnostics(msg):
         for status in msg.status:
@@ -251,7 +242,7 @@ def run_demo(bag, out_dir, checkpoint=None, rate=1.0, quiet=False, startup_s=90.
                 executor.spin_once(timeout_sec=max(0.0, min(0.005, due - time.monotonic())))
             publishers[topic].publish(data)
             if topic == image_topic:
-                sent[round(timestamp / 1e9, 6)] = time.monotonic()
+                sent[timestamp] = time.monotonic()
         end = time.monotonic() + 3.0
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.05)
