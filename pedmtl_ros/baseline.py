@@ -316,7 +316,7 @@ def run_baseline(root, out_dir, fps=10.0, seq_len=15, width_divisor=4, epochs=60
     :returns: a JSON-ready dict of the evaluation rows, as :func:`pedmtl_ros.evaluate.evaluate`
     :raises ValueError: for a patience under 1 or an unknown box source
     """
-    from safetensors.torch import load_file, save_file
+    from pedmtl_ros.tensorfile import load_file, save_file
     if patience is not None and patience < 1:
         raise ValueError(f'patience must be at least 1 (or None), got {patience}')
     if boxes not in BOX_SOURCES:

@@ -12,8 +12,7 @@ from pedmtl_ros.atomic import atomic_write_bytes
 from pedmtl_ros.config import ModelConfig
 from pedmtl_ros.errors import CheckpointError, ConfigError
 from pedmtl_ros.model.multitask import MultitaskNet
-from safetensors import SafetensorError
-from safetensors.torch import load as st_load, save as st_save
+from pedmtl_ros.tensorfile import dumps, header, loads
 import torch
 
 FORMAT = 'pedmtl_ros-checkpoint'
@@ -63,7 +62,7 @@ def save_checkpoint(path, model, fps, extra=None, tensors=None):
         state[f'extra.{key}'] = value.detach().cpu().contiguous()
     metadata = {'format': FORMAT, 'version': VERSION, 'model_config': model.config.to_json(),
                 'fps': repr(float(fps)), 'extra': json.dumps(extra or {}, sort_keys=True)}
-    return atomic_write_bytes(path, st_save(state, metadata=metadata))
+    return atomic_write_bytes(path, dumps(state, metadata))
 
 
 def _parse(path):
@@ -87,11 +86,11 @@ def _parse(path):
             raise CheckpointError(str(path), 'truncated or not a safetensors file (header '
                                              'runs past the end; pickled checkpoints are '
                                              'refused)')
-        metadata = json.loads(data[8:8 + header_len]).get('__metadata__') or {}
-        tensors = st_load(data)
+        metadata = header(data).get('__metadata__') or {}
+        tensors = loads(data)
     except CheckpointError:
         raise
-    except (SafetensorError, ValueError, UnicodeDecodeError, AttributeError) as exc:
+    except (ValueError, AttributeError) as exc:
         raise CheckpointError(str(path), f'not a valid safetensors file '
                                          f'({str(exc).splitlines()[0][:120]})') from None
     if metadata.get('format') != FORMAT:

@@ -65,6 +65,7 @@ def test_checkpoint_mismatched_tensors(tmp_path, tiny_model):
     path = _saved(tmp_path, tiny_model)
     wider = MultitaskNet(tiny_config(lstm_hidden=(8, 8, 16)))
     # a checkpoint whose config says one thing and whose tensors say another
+    pytest.importorskip('safetensors')  # an independent writer (no rosdep key: pip only)
     from safetensors.torch import load_file, save_file
     from safetensors import safe_open
     with safe_open(str(path), 'pt') as handle:
@@ -77,6 +78,7 @@ def test_checkpoint_mismatched_tensors(tmp_path, tiny_model):
 
 
 def test_checkpoint_foreign_safetensors(tmp_path):
+    pytest.importorskip('safetensors')
     from safetensors.torch import save_file
     path = tmp_path / 'other.safetensors'
     save_file({'w': torch.zeros(2)}, str(path))
