@@ -416,7 +416,8 @@ def cmd_replay(args):
     from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
     from pedmtl_ros.replay import format_rows, run_replays
     loaded = load_checkpoint(args.checkpoint or default_checkpoint())
-    rows = run_replays(args.bag, loaded, args.drop, args.seeds, args.drop_at, args.max_gap_s)
+    rows = run_replays(args.bag, loaded, args.drop, args.seeds, args.drop_at, args.max_gap_s,
+                       args.fill)
     print(json.dumps(rows, indent=2) if args.json else format_rows(rows))
     return 0
 
@@ -688,6 +689,9 @@ def build_parser():
                         help='random seeds of each fraction (0 1 2)')
     replay.add_argument('--max-gap-s', type=float,
                         help="the longest gap the window bridges (the node's default, 0.5)")
+    replay.add_argument('--fill', action='store_true',
+                        help="fill a bridged gap's missed slots with the frame after it (not "
+                             'what the node does; for comparison)')
     replay.add_argument('--json', action='store_true', help='print JSON')
     replay.set_defaults(func=cmd_replay)
 

@@ -10,6 +10,10 @@ stream loses them:
 - ``node``: frames the node would have taken but was too busy for (a loaded host); the
   images after such a frame are dropped with it until the next one falls due.
 
+With ``fill``, a bridged gap's missed slots are filled with the frame after it (the engine
+runs it once per missed slot before the stream takes it): the design the node does not use,
+kept here to compare against.
+
 Each run is scored against the bag's ``/pie/ground_truth``: the share of pedestrians after
 the stream's first full window that carry a known intent, and intention accuracy on the
 detections matched to a ground-truth box (IoU at least 0.5) where both intents are known.
@@ -91,7 +95,7 @@ def read_stream(bag):
     return frames, truth, camera or Camera()
 
 
-def replay(stream, frames, drop=0.0, drop_at='bag', seed=0, camera=Camera()):
+def replay(stream, frames, drop=0.0, drop_at='bag', seed=0, camera=Camera(), fill=False):
     """
     Feed frames to a stream, dropping some at random.
 
@@ -101,6 +105,7 @@ def replay(stream, frames, drop=0.0, drop_at='bag', seed=0, camera=Camera()):
     :param drop_at: where (:data:`DROP_POINTS`): ``bag`` images, or frames due at the ``node``
     :param seed: the drops' random seed
     :param camera: the :class:`~pedmtl_ros.stream.Camera`
+    :param fill: fill the slots a bridged gap missed with the frame after it
     :returns: ``{stamp_ns: table}`` of the frames the stream took, and the dropped count
     :raises ValueError: for a drop fraction outside ``[0, 1)`` or an unknown ``drop_at``
     """
@@ -123,10 +128,23 @@ def replay(stream, frames, drop=0.0, drop_at='bag', seed=0, camera=Camera()):
         if drop_at == 'node' and stream.due(stamp) and rng.random() < drop:
             dropped, busy_since = dropped + 1, stamp
             continue
+        if fill:
+            _fill(stream, rgb, stamp)
         frame = stream.feed(rgb, rgb.shape[:2], stamp, camera)
         if frame is not None:
             outputs[stamp_ns] = frame.table
     return outputs, dropped
+
+
+def _fill(stream, rgb, stamp):
+    # the slots a gap the sampler will bridge missed, taken by this frame beforehand
+    sampler = stream.sampler
+    if sampler.last_taken is None or stamp < sampler.last_seen:
+        return
+    gap = stamp - sampler.last_taken
+    if 1.5 * sampler.period < gap <= sampler.max_gap_s:
+        for _ in range(round(gap / sampler.period) - 1):
+            stream.engine.process(rgb, rgb.shape[:2])
 
 
 def score(outputs, truth, seq_len):
@@ -157,7 +175,7 @@ def score(outputs, truth, seq_len):
 
 
 def run_replays(bag, loaded, drops=(0.0, 0.1, 0.3), seeds=(0, 1, 2), drop_at='bag',
-                max_gap_s=None):
+                max_gap_s=None, fill=False):
     """
     Replay a bag for each drop fraction and seed (one seed for no drop).
 
@@ -167,6 +185,7 @@ def run_replays(bag, loaded, drops=(0.0, 0.1, 0.3), seeds=(0, 1, 2), drop_at='ba
     :param seeds: the seeds of each fraction above zero
     :param drop_at: where frames drop (:data:`DROP_POINTS`)
     :param max_gap_s: the longest gap bridged (``None``: the node's default)
+    :param fill: fill bridged gaps with the frame after them (:func:`replay`)
     :returns: a list of row dicts: ``drop``, ``seed``, ``dropped``, ``resets``, ``bridged``
         and :func:`score`'s keys
     """
@@ -180,8 +199,9 @@ def run_replays(bag, loaded, drops=(0.0, 0.1, 0.3), seeds=(0, 1, 2), drop_at='ba
                 stream = PedestrianStream(engine, loaded['fps'],
                                           MAX_GAP_S if max_gap_s is None else max_gap_s)
                 engine.reset()
-                outputs, dropped = replay(stream, frames, drop, drop_at, seed, camera)
-                row = {'drop': drop, 'drop_at': drop_at, 'seed': seed, 'dropped': dropped,
+                outputs, dropped = replay(stream, frames, drop, drop_at, seed, camera, fill)
+                row = {'drop': drop, 'drop_at': drop_at, 'fill': fill, 'seed': seed,
+                       'dropped': dropped,
                        'resets': stream.resets, 'bridged': stream.bridged}
                 row.update(score(outputs, truth, loaded['config'].seq_len))
                 rows.append(row)
@@ -195,10 +215,11 @@ def format_rows(rows):
     :param rows: :func:`run_replays`'s rows
     :returns: the table text
     """
-    lines = ['| drop | at | seed | dropped | frames | resets | gaps bridged | pedestrians | '
-             'known intent | scored | accuracy |', '|' + '---|' * 11]
+    lines = ['| drop | at | fill | seed | dropped | frames | resets | gaps bridged | '
+             'pedestrians | known intent | scored | accuracy |', '|' + '---|' * 12]
     for r in rows:
-        lines.append(f'| {r["drop"]:.0%} | {r["drop_at"]} | {r["seed"]} | {r["dropped"]} | '
+        lines.append(f'| {r["drop"]:.0%} | {r["drop_at"]} | {"yes" if r["fill"] else "no"} | '
+                     f'{r["seed"]} | {r["dropped"]} | '
                      f'{r["frames"]} | {r["resets"]} | {r["bridged"]} | {r["pedestrians"]} | '
                      f'{r["known_share"]:.3f} | {r["scored"]} | {r["accuracy"]:.3f} |')
     return '\n'.join(lines)

@@ -6,9 +6,9 @@ bag loop would silently change that meaning, so the sampler takes frames one tra
 apart and asks for a window reset when the stream breaks: a stamp going backwards, a change of
 resolution, or a gap longer than ``max_gap_s``. A shorter gap (a dropped frame, a busy host)
 is bridged: the window goes on with the frames that came, so intention stays known. Filling
-the missed slots with the newest frame instead scored within 0.02 of bridging on the demo bag
-with 10% and 30% of its frames dropped, for extra ConvLSTM steps on an already late frame
-(BENCHMARKS.md, "Dropped frames").
+the missed slots with the frame after the gap instead scored within 0.01 of bridging on
+average (at most 0.024 in one run) on the demo bag with 10% and 30% of its frames dropped, for
+extra ConvLSTM steps on a frame that is already late (BENCHMARKS.md, "Dropped frames").
 """
 
 TAKE = 'take'

@@ -80,6 +80,22 @@ def test_replay_at_the_node_drops_a_due_frame_with_the_images_until_the_next_is_
     assert outputs == {} and dropped == 9
 
 
+def test_replay_fill_runs_the_engine_once_per_missed_slot_of_a_bridged_gap():
+    # 10 fps frames with 0.3 s and 0.6 s gaps: the first is bridged (2 slots missed), the
+    # second resets the window (nothing to fill)
+    frames = [(round(t * 1e9), np.zeros((40, 60, 3), np.uint8))
+              for t in (0.0, 0.1, 0.4, 0.5, 1.1, 1.2)]
+    engine = FakeEngine(3)
+    stream = PedestrianStream(engine, fps=10.0, max_gap_s=0.5)
+    replay(stream, frames, fill=True)
+    assert (stream.processed, stream.bridged, stream.resets) == (6, 1, 1)
+    assert engine.frames == 2  # the two frames after the reset
+    # the window filled twice over the gap: frame 0.4 s is its fifth frame, not its third
+    filled = FakeEngine(3)
+    replay(PedestrianStream(filled, fps=10.0, max_gap_s=0.5), frames[:3], fill=True)
+    assert filled.frames == 5
+
+
 def test_replay_refuses_bad_arguments():
     stream = PedestrianStream(FakeEngine(3), fps=10.0)
     with pytest.raises(ValueError, match=r'drop must lie in \[0, 1\)'):
