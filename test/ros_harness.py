@@ -1,9 +1,11 @@
 """Run the installed detector_node as a subprocess and talk to it over DDS (test helper)."""
 
+import fcntl
 import os
 from pathlib import Path
 import signal
 import subprocess
+import tempfile
 import time
 
 from pedmtl_ros.ros.conversions import stamp_to_seconds
@@ -14,6 +16,44 @@ from sensor_msgs.msg import Image, PointCloud2
 REPO = Path(__file__).resolve().parents[1]
 INSTALL = REPO / 'install' / 'pedmtl_ros'
 NODE = INSTALL / 'lib' / 'pedmtl_ros' / 'detector_node'
+
+
+# DDS domains: with ROS_DOMAIN_ID set every test uses it; otherwise this run takes a block of
+# DOMAIN_BLOCK domains that no other test run on the machine holds (an exclusive lock on a file
+# per block, released when the process ends) and goes through them in turn, so that a test
+# never meets the last one's node while its participant is still being forgotten
+DOMAIN_BLOCK = 8
+DOMAIN_BLOCKS = range(1, 101 - DOMAIN_BLOCK, DOMAIN_BLOCK)  # within Fast DDS's port range
+_block = {}
+
+
+def _lock_block():
+    for first in DOMAIN_BLOCKS:
+        handle = open(Path(tempfile.gettempdir()) / f'pedmtl_ros-dds-{first}.lock', 'w')
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            continue
+        return first, handle
+    raise RuntimeError(f'every block of {DOMAIN_BLOCK} DDS domains in 1..100 is held by another '
+                       'test run; set ROS_DOMAIN_ID')
+
+
+def next_domain():
+    """
+    Give the DDS domain for the next test's node and harness.
+
+    :returns: ``ROS_DOMAIN_ID`` when it is set, else the next domain of this run's block
+    """
+    if os.environ.get('ROS_DOMAIN_ID'):
+        return int(os.environ['ROS_DOMAIN_ID'])
+    if not _block:
+        _block['first'], _block['lock'] = _lock_block()
+        _block['next'] = 0
+    domain = _block['first'] + _block['next'] % DOMAIN_BLOCK
+    _block['next'] += 1
+    return domain
 
 
 def ros_env(domain_id):

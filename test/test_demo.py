@@ -1,7 +1,6 @@
 """`pedmtl demo`: node + player + planner subscriber + summary, on a small generated bag."""
 
 import json
-import os
 from pathlib import Path
 
 from conftest import tiny_config
@@ -12,11 +11,12 @@ from pedmtl_ros.model.multitask import MultitaskNet
 from pedmtl_ros.ros.demo import node_environment, run_demo, summarize
 from pedmtl_ros.schema import intent_table
 import pytest
+from ros_harness import next_domain
 import torch
 
 
 def test_demo_runs_node_and_scores_against_truth(tmp_path, monkeypatch):
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(60 + os.getpid() % 30))
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(next_domain()))
     root = tmp_path / 'mini'
     generate(root, SynthConfig(videos=1, seconds=2.0, width=640, height=360, seed=8,
                                sets=('set03',)))

@@ -15,7 +15,7 @@ from pedmtl_ros.ros.parameters import INPUT_DEPTH, PARAMETERS
 import pytest
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
 from rclpy.serialization import serialize_message
-from ros_harness import Harness, NODE, start_node, stop
+from ros_harness import Harness, next_domain, NODE, start_node, stop
 from sensor_msgs.msg import Image
 import torch
 
@@ -34,7 +34,7 @@ def checkpoint(tmp_path_factory):
     return path
 
 
-_domain = [40 + os.getpid() % 50]
+_domain = [None]  # the current test's DDS domain
 
 
 @pytest.fixture
@@ -43,7 +43,7 @@ def run(tmp_path, checkpoint):
     started = []
 
     def launch(**params):
-        _domain[0] += 1
+        _domain[0] = next_domain()
         values = {'checkpoint': checkpoint, 'reliability': 'reliable', 'conf_threshold': 0.1,
                   'warn_throttle_s': 0.0}
         values.update(params)
@@ -302,7 +302,7 @@ def _startup_failure(domain, *params, without_bf16=False):
 def test_detector_node_bad_checkpoint_stops_with_one_line(tmp_path):
     bad = tmp_path / 'bad.safetensors'
     bad.write_bytes(b'junk')
-    assert _startup_failure(99, f'checkpoint:={bad}') == (
+    assert _startup_failure(next_domain(), f'checkpoint:={bad}') == (
         2, [f'detector_node: error: {bad}: truncated: 4 bytes'])
 
 
@@ -324,7 +324,7 @@ def test_detector_node_runs_all_its_torch_work_on_the_worker_thread(checkpoint, 
                         on_thread(detector_node.load_checkpoint))
     for name in ('__init__', 'warm_up', 'process'):
         monkeypatch.setattr(StreamingEngine, name, on_thread(getattr(StreamingEngine, name)))
-    _domain[0] += 1
+    _domain[0] = next_domain()
     rclpy.init(args=['--ros-args', '-p', f'checkpoint:={checkpoint}'], domain_id=_domain[0])
     try:
         node = detector_node.DetectorNode()
@@ -350,14 +350,14 @@ def test_detector_node_runs_its_detector_in_bf16_when_asked(run):
 
 
 def test_detector_node_bf16_without_optimize_stops_with_one_line(checkpoint):
-    assert _startup_failure(98, f'checkpoint:={checkpoint}', 'optimize:=false',
+    assert _startup_failure(next_domain(), f'checkpoint:={checkpoint}', 'optimize:=false',
                             'precision:=bf16') == (
         2, ["detector_node: error: precision 'bf16' needs optimize=True (the reference path "
             'is float32)'])
 
 
 def test_detector_node_bf16_without_onednn_bfloat16_stops_with_one_line(checkpoint):
-    assert _startup_failure(97, f'checkpoint:={checkpoint}', 'precision:=bf16',
+    assert _startup_failure(next_domain(), f'checkpoint:={checkpoint}', 'precision:=bf16',
                             without_bf16=True) == (
         2, ["detector_node: error: precision 'bf16' needs a CPU on which oneDNN runs bfloat16 "
             '(AVX-512 BW/VL/DQ, AVX-NE-CONVERT or AMX), and this one has none: use fp32'])
@@ -457,7 +457,7 @@ def test_detector_node_decodes_a_large_jpeg_reduced_with_boxes_in_its_pixels(
     def jpeg(stamp):
         return CompressedImage(header=make_header(stamp, 'camera'), format='jpeg', data=data)
 
-    _domain[0] += 1
+    _domain[0] = next_domain()
     log = tmp_path / 'node.log'
     params = {'checkpoint': checkpoint, 'reliability': 'reliable', 'conf_threshold': 0.0,
               'transport': 'compressed'}
@@ -602,7 +602,7 @@ def _jpeg(stamp, seed=0):
 
 def _started(tmp_path, params, remaps=(), **harness_args):
     # a node and a harness on a fresh domain; the caller stops both
-    _domain[0] += 1
+    _domain[0] = next_domain()
     log = tmp_path / 'node.log'
     values = {'reliability': 'reliable', 'conf_threshold': 0.1, 'warn_throttle_s': 0.0}
     values.update(params)
@@ -662,7 +662,7 @@ def test_detector_node_in_a_namespace_moves_its_topics_but_not_diagnostics(tmp_p
     ('reliability:=RELIABLE',
      "parameter reliability: 'RELIABLE' is not one of best_effort, reliable")])
 def test_detector_node_refuses_an_unknown_choice_with_one_line(param, line):
-    _domain[0] += 1
+    _domain[0] = next_domain()
     assert _startup_failure(_domain[0], param) == (2, [f'detector_node: error: {line}'])
 
 

@@ -1,6 +1,5 @@
 """`pedmtl play`: publish a bag through rclpy, subscribe, compare with the bag."""
 
-import os
 import subprocess
 import time
 
@@ -9,7 +8,7 @@ from pedmtl_ros.data import bags
 import pytest
 import rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_harness import INSTALL, ros_env
+from ros_harness import INSTALL, next_domain, ros_env
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 
@@ -63,7 +62,7 @@ MATCHED = ['--wait', '30', '--delay', '1']
 
 
 def test_play_publishes_every_image_with_recorded_stamps(bag):
-    domain = 150 + os.getpid() % 50
+    domain = next_domain()
     argv = [str(bag), '--clock', '--rate', '2.0'] + MATCHED
     code, output, images, clocks, infos = _listen(domain, argv)
     assert code == 0, output
@@ -79,7 +78,7 @@ def test_play_publishes_every_image_with_recorded_stamps(bag):
 
 
 def test_play_topic_filter_and_bad_bag(bag, tmp_path):
-    domain = 151 + os.getpid() % 50
+    domain = next_domain()
     code, output, images, _, infos = _listen(domain, [str(bag), '--topics', bags.INFO_TOPIC] +
                                              MATCHED)
     assert code == 0 and images == [] and len(infos) == 12 and 'played 12 messages' in output

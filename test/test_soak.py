@@ -16,7 +16,7 @@ from pedmtl_ros.ros.soak import (cpu_steal_s, latency_drift, parse_node_params, 
                                  plot_soak, raw_images, resize_images, rss_growth, rss_mb,
                                  summarize)
 import pytest
-from ros_harness import INSTALL, ros_env
+from ros_harness import INSTALL, next_domain, ros_env
 import torch
 
 PEDMTL = INSTALL / 'lib' / 'pedmtl_ros' / 'pedmtl'
@@ -177,7 +177,7 @@ def test_run_soak_streams_through_the_node(tmp_path):
         [str(PEDMTL), 'soak', str(bag), '--seconds', '6', '--rate', '30', '--warmup', '1',
          '--checkpoint', str(checkpoint), '--out', str(out), '--annotated',
          '--param', 'lookahead:=false'],
-        env=node_environment(ros_env(30 + os.getpid() % 10)), capture_output=True, text=True,
+        env=node_environment(ros_env(next_domain())), capture_output=True, text=True,
         timeout=180)
     assert (out / 'soak.json').is_file(), done.stdout + done.stderr
     record = json.loads((out / 'soak.json').read_text())
