@@ -72,6 +72,7 @@ def test_descriptions_are_short():
     ('reliability', 'RELIABLE', 'best_effort, reliable'),
     ('device', 'tpu', 'cpu, cuda, cuda:N'),
     ('device', 'cuda:x', 'cpu, cuda, cuda:N'),
+    ('device', 'cuda:N', 'cpu, cuda, cuda:N'),
     ('precision', 'fp16', 'fp32, bf16')])
 def test_check_choices_refuses_an_unknown_value_in_one_line(name, value, valid):
     values = dict(_defaults(), **{name: value})

@@ -111,7 +111,10 @@ def check_choices(values):
         if not (isinstance(limits, tuple) and isinstance(limits[0], str)):
             continue
         value = values[name]
-        valid = value in limits or (name == 'device' and re.fullmatch(r'cuda:\d+', value))
+        if name == 'device':  # 'cuda:N' stands for an index
+            valid = value in ('cpu', 'cuda') or re.fullmatch(r'cuda:\d+', value)
+        else:
+            valid = value in limits
         if not valid:
             raise ConfigError(f'parameter {name}', f'{value!r} is not one of '
                                                    f'{", ".join(limits)}')
