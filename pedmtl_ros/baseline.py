@@ -38,7 +38,7 @@ MATCH_IOU = 0.5  # the IoU a detection needs to stand for an annotated pedestria
 # epochs without a lower validation loss before the baseline stops, per box source (None:
 # never): 10 converges on the annotations' boxes; on a detector's, the validation loss jumps
 # between epochs while it falls, and 10 stopped seed 1 at epoch 31 (test AUC 0.716) where all
-# 60 epochs gave 0.845 (RESULTS.md, session 33)
+# 60 epochs gave 0.845 (RESULTS.md)
 DEFAULT_PATIENCE = {'truth': 10, 'detector': None, 'tracked': None}
 
 

@@ -31,17 +31,17 @@ COST_RATE = 0.2  # how fast the running means of stage times follow the last fra
 RECHECK_EVERY = 50  # after warm_up(choose_heads=True), the 50th frame runs the other heads
 # after a recheck that kept the choice, the next comes twice as many frames later, up to this
 # (at 10 fps about 5 min): one recheck of a way 5 times slower every 50 frames delayed the
-# frames after it and cost latency at 10 Hz (BENCHMARKS.md, session 28)
+# frames after it and cost latency at 10 Hz (BENCHMARKS.md)
 RECHECK_MAX = 3200
 SWITCH_AFTER = 3  # frames in a row before lookahead rolls the windows inline, or back
 # rolling inline, the way back weighs the steps ahead's running mean from before the switch,
 # which nothing times again; after this many frames in a row inline the background is tried
 # (a trial that falls back inline within TRIAL_FRAMES doubles the wait, up to TRIAL_MAX): a
-# 30 Hz soak had stayed inline on 362 frames of 593 (BENCHMARKS.md, session 29)
+# 30 Hz soak had stayed inline on 362 frames of 593 (BENCHMARKS.md)
 TRIAL_AFTER = 100
 TRIAL_FRAMES = 2 * SWITCH_AFTER
 TRIAL_MAX = 3200
-ROLL_BATCH = 7  # windows per batched step of RollingWindows (BENCHMARKS.md, session 27)
+ROLL_BATCH = 7  # windows per batched step of RollingWindows (BENCHMARKS.md)
 BACKGROUND_NICE = 19  # the steps ahead's thread: the lowest priority, it yields to every other
 # the detector's arithmetic: float32 (the reference), or bfloat16, which oneDNN runs on the
 # matrix units of CPUs that have them (AMX) and which is not equal to the reference
@@ -74,7 +74,7 @@ def check_precision(dtype, device):
         bf16_native`): oneDNN emulates the arithmetic there (its v0.20 release notes), which
         OpenVINO's bfloat16 guide calls significantly slower than FP32. No such CPU was
         measured here; emulated bfloat16 training on AVX2 took 7-8 times the float32 step
-        (RESULTS.md, session 26)
+        (RESULTS.md)
     """
     if dtype != torch.bfloat16 or torch.device(device).type != 'cpu':
         return
@@ -297,7 +297,7 @@ class RollingWindows:
     costs the same ``T`` steps, but as ``T`` convolutions at batch 1 in a row per layer,
     which keep the CPU's vector units less busy: on a CPU with AVX2 alone the steps of
     ``T - 1`` windows took a quarter to a third less time in batches of 7 than one window
-    after another (BENCHMARKS.md, session 27). Each window's arithmetic is that of
+    after another (BENCHMARKS.md). Each window's arithmetic is that of
     :meth:`~pedmtl_ros.model.convlstm.ConvLSTMHead.advance` over it from zero state, within
     float rounding. Call it under ``torch.inference_mode``: the slots are zeroed in place.
     """
@@ -587,7 +587,7 @@ class StreamingEngine:
         # either head, and a thread that rolled the windows inline (their states allocated
         # on its heap, which keeps them) for the first time after warm-up stepped the
         # resident set up (in the engine alone by 1-29 MB at the first such frames, 2 MB
-        # with a thread per head; BENCHMARKS.md, session 29)
+        # with a thread per head; BENCHMARKS.md)
         self.head_pools = {name: ThreadPoolExecutor(1, thread_name_prefix=f'pedmtl-head-{name}',
                                                     initializer=torch.set_num_threads,
                                                     initargs=(self.head_threads,))
@@ -598,7 +598,7 @@ class StreamingEngine:
         # nothing: each batch after the first takes its step on a helper thread of its own,
         # one intra-op thread each, up to one per core besides the first (on the 2-core AMD
         # EPYC, in the node at 10 Hz, the shipped weights' two batches took 34-38 ms on two
-        # threads against 37-48 on one, BENCHMARKS.md, session 29)
+        # threads against 37-48 on one, BENCHMARKS.md)
         self.lookahead = lookahead
         self.ahead_pool = ThreadPoolExecutor(1, thread_name_prefix='pedmtl-ahead',
                                              initializer=background_thread,
@@ -913,7 +913,7 @@ class StreamingEngine:
             # frames back to back roll the windows inline: that path too, each way the heads
             # may run. Its thread allocates the windows' states there, and the heads in
             # parallel put it on the intention's head thread (27 and 44 MB more resident in one
-            # measurement, BENCHMARKS.md, session 28). The heads' means stay as timed; the
+            # measurement, BENCHMARKS.md). The heads' means stay as timed; the
             # inline roll's, which the way back to the background weighs, is that of the
             # heads' kept way
             choosing, self._choosing = self._choosing, False

@@ -20,7 +20,7 @@ def bf16_supported():
     Tell whether oneDNN has a bfloat16 path on this CPU.
 
     It needs AVX-512 (BW, VL and DQ), AVX-NE-CONVERT or AMX. On a CPU with AVX2 alone, such
-    as the AMD EPYC of RESULTS.md's session 26, reordering a bfloat16 weight for oneDNN fails.
+    as one AMD EPYC of RESULTS.md, reordering a bfloat16 weight for oneDNN fails.
 
     :returns: ``torch.ops.mkldnn._is_mkldnn_bf16_supported()``, ``False`` where oneDNN or that
         query is missing
@@ -35,7 +35,7 @@ def bf16_native():
 
     Without them, bfloat16 arithmetic (``torch.autocast`` on the CPU among it) is emulated, and
     slower than float32: an edge16 detector training step took 7–8 times as long on a CPU
-    with AVX2 alone (RESULTS.md, session 26).
+    with AVX2 alone (RESULTS.md).
 
     :returns: ``True`` where ``torch.cpu`` reports AMX tiles or AVX-512 BF16
     """
