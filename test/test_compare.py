@@ -95,3 +95,18 @@ def test_compare_cli_json_text_and_bad_files(tmp_path, capsys):
     assert 'cannot be read' in capsys.readouterr().err
     with pytest.raises(InputError, match='cannot be read'):
         load_result(tmp_path / 'missing.json')
+
+
+def test_compare_of_two_pedestrians_gives_the_hand_computed_difference():
+    # the windows of test_metrics' two-pedestrian case: A's AUC 0.75 and balanced accuracy
+    # 7/12, B's 1 and 1, so the difference's interval closes on +0.25 and +5/12
+    keys = [('set03/video_0001', 14 + i, 'p') for i in range(3)] + \
+        [('set03/video_0001', 14 + i, 'n') for i in range(2)]
+    labels = [1, 1, 1, 0, 0]
+    a = _result('a', keys, labels, [0.9, 0.5, 0.2, 0.5, 0.1])
+    b = _result('b', keys, labels, [0.9, 0.7, 0.6, 0.4, 0.1])
+    row = compare(a, b, rounds=100)['rows']['all peds']
+    assert row['groups'] == 2 and row['windows'] == 5
+    assert row['auc']['interval'] == pytest.approx([0.25, 0.25])
+    assert row['balanced_accuracy']['a'] == pytest.approx(7 / 12)
+    assert row['balanced_accuracy']['interval'] == pytest.approx([5 / 12, 5 / 12])

@@ -136,6 +136,39 @@ def test_evaluate_reads_intention_where_the_anchor_assignment_puts_each_pedestri
     assert read['best'] != read['free']  # the set has pedestrians that share a slot
 
 
+def test_evaluate_reads_each_window_at_its_own_row_column_and_anchor(setup, monkeypatch):
+    # every (anchor, row, column) of the crossing map gets a value of its own, so the score
+    # a window gets names the slot evaluation read; it must be the slot the pedestrian's box
+    # is coded to (encode_targets), not a neighbour's
+    from pedmtl_ros import evaluate as evaluation
+    root, checkpoints, cache = setup
+
+    def coded(intent_logits):
+        n, a, _, h, w = intent_logits.shape
+        slots = torch.arange(a * h * w, dtype=torch.float32).reshape(1, a, h, w)
+        return ((slots + 1) / (a * h * w + 1)).expand(n, a, h, w)
+
+    monkeypatch.setattr(evaluation, 'intention_probs', coded)
+    result = evaluate(root, checkpoints[4], cache_dir=cache, progress=False)
+    model = MultitaskNet(tiny_config(tap_layer=4))
+    height, width = model.detector.grid
+    total = model.detector.num_anchors * height * width
+    table = result['rows']['all peds']['windows']
+    dataset = pie.PieDataset(root)
+    videos = {f'{s}/{v}': video_targets(dataset, s, v) for s, v in split_videos(dataset, 'test')}
+    read, want = [], []
+    for (video, frame, ped), score in zip(table['keys'], table['scores']):
+        slot = round(score * (total + 1)) - 1
+        read.append((slot // (height * width), slot // width % height, slot % width))
+        targets = videos[video]
+        codes = encode_targets(torch.from_numpy(targets.boxes[frame]), model.detector.grid,
+                               model.detector.anchors)
+        row = targets.ped_ids[frame].index(ped)
+        want.append((int(codes['anchor'][row]), int(codes['row'][row]), int(codes['col'][row])))
+    assert read and read == want
+    assert len({slot[2] for slot in want}) > 1  # the pedestrians are in several columns
+
+
 def test_evaluate_gives_a_motion_head_the_frame_before_each_window(setup, tmp_path,
                                                                    monkeypatch):
     root, _, cache = setup

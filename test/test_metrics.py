@@ -185,3 +185,44 @@ def test_assign_detections_gives_each_box_its_best_free_detection_by_score():
     assert assign_detections(det[2:3], scores[2:3], gt, iou_threshold=0.9).tolist() == [-1] * 3
     assert assign_detections(np.zeros((0, 4)), np.zeros(0), gt).tolist() == [-1] * 3
     assert assign_detections(det, scores, np.zeros((0, 4))).tolist() == []
+
+
+# two pedestrians: P crosses (three windows), N does not (two). A round of the bootstrap that
+# has both classes drew both pedestrians, so it scores exactly the windows below, and every
+# interval closes on the all-windows value, which is worked out by hand
+TWO_LABELS = [1, 1, 1, 0, 0]
+TWO_GROUPS = ['P', 'P', 'P', 'N', 'N']
+# A, at or above 0.5: P 1 1 0 (recall 2/3), N 1 0 (recall 1/2): balanced 7/12. Of its six
+# (P, N) pairs, P scores higher in 4 and ties in 1: AUC 4.5/6. With "above" instead, P would
+# be 1 0 0 and N 0 0: balanced 2/3; plain accuracy would be 3/5
+TWO_A = [0.9, 0.5, 0.2, 0.5, 0.1]
+# B: P 1 1 1, N 0 0: balanced 1, AUC 1
+TWO_B = [0.9, 0.7, 0.6, 0.4, 0.1]
+
+
+def test_binary_metrics_predicts_crossing_at_the_threshold_itself():
+    m = binary_metrics(TWO_LABELS, TWO_A)
+    assert m['balanced_accuracy'] == pytest.approx(7 / 12)
+    assert m['accuracy'] == pytest.approx(3 / 5) and m['auc'] == pytest.approx(4.5 / 6)
+
+
+def test_bootstrap_ci_of_two_pedestrians_closes_on_the_hand_computed_values():
+    ci = bootstrap_ci(TWO_LABELS, TWO_A, TWO_GROUPS, rounds=200)
+    assert ci['groups'] == 2
+    assert ci['balanced_accuracy'] == pytest.approx([7 / 12, 7 / 12])
+    assert ci['auc'] == pytest.approx([0.75, 0.75])
+    # binary_metrics' interval is this one, at its threshold
+    assert binary_metrics(TWO_LABELS, TWO_A, groups=TWO_GROUPS)['ci95'] == \
+        bootstrap_ci(TWO_LABELS, TWO_A, TWO_GROUPS)
+
+
+def test_paired_bootstrap_of_two_pedestrians_closes_on_the_hand_computed_difference():
+    paired = paired_bootstrap(TWO_LABELS, TWO_A, TWO_B, TWO_GROUPS, rounds=200)
+    auc_row, balanced = paired['auc'], paired['balanced_accuracy']
+    assert (auc_row['a'], auc_row['b']) == (pytest.approx(0.75), pytest.approx(1.0))
+    assert auc_row['difference'] == pytest.approx(0.25)
+    assert auc_row['interval'] == pytest.approx([0.25, 0.25])
+    assert (balanced['a'], balanced['b']) == (pytest.approx(7 / 12), pytest.approx(1.0))
+    assert balanced['interval'] == pytest.approx([5 / 12, 5 / 12])
+    assert auc_row['share_not_better'] == balanced['share_not_better'] == 0.0
+    assert paired['groups'] == 2 and 0 < paired['rounds'] < 200
