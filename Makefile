@@ -16,7 +16,7 @@ export PYTHONUNBUFFERED := 1
 INSTALLED := PYTHONPATH=$(CURDIR)/install/pedmtl_ros/lib/python3.11/site-packages \
 	$(CURDIR)/install/pedmtl_ros/lib/pedmtl_ros
 
-.PHONY: install test demo bench node-latency soak soak-ci lint clean
+.PHONY: install test demo bench node-latency soak soak-ci lint mutation clean
 
 install: $(BUILD_STAMP)
 
@@ -64,8 +64,17 @@ soak: install
 soak-ci: install
 	$(INSTALLED)/pedmtl soak bags/pedmtl_demo --seconds 60 --rate 30 --out out/soak-ci
 
+# mutation testing of the core modules against their own test modules (setup.cfg [mutmut]);
+# not part of make test: about 5 min on 2 cores. One OpenMP thread: a forked test run that
+# inherits a thread pool spins in it until its CPU limit, which mutmut would count as a kill
+mutation: install
+	@$(PY) -c 'import mutmut' 2>/dev/null || $(PY) -m pip install --quiet --disable-pip-version-check mutmut
+	-OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(VENV)/bin/mutmut run --max-children 2
+	$(VENV)/bin/mutmut export-cicd-stats && cat mutants/mutmut-cicd-stats.json
+	$(VENV)/bin/mutmut results
+
 lint: install
 	$(PY) -m pytest -q test/test_flake8.py test/test_pep257.py
 
 clean:
-	rm -rf build install log out
+	rm -rf build install log out mutants

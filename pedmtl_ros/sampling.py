@@ -59,7 +59,7 @@ class FrameSampler:
         :returns: ``False`` only when :meth:`decide` would return :data:`SKIP` (ignoring a
             resolution change, which :meth:`decide` still catches)
         """
-        if self.last_taken is None or self.last_seen is None or stamp < self.last_seen:
+        if self.last_taken is None or stamp < self.last_seen:  # both None until a first frame
             return True
         return stamp - self.last_taken >= (1.0 - self.tolerance) * self.period
 

@@ -226,3 +226,50 @@ def test_paired_bootstrap_of_two_pedestrians_closes_on_the_hand_computed_differe
     assert balanced['interval'] == pytest.approx([5 / 12, 5 / 12])
     assert auc_row['share_not_better'] == balanced['share_not_better'] == 0.0
     assert paired['groups'] == 2 and 0 < paired['rounds'] < 200
+
+
+def test_binary_metrics_with_four_different_counts_and_its_own_threshold():
+    # at 0.6: positives 0.9 0.8 0.7 | 0.3 0.45 (tp 3, fn 2); negatives 0.65 | 0.2 0.1 0.4
+    # 0.58 (fp 1, tn 4). Of the 25 (positive, negative) pairs the positive is higher in 20
+    labels = [1] * 5 + [0] * 5
+    scores = [0.9, 0.8, 0.7, 0.3, 0.45, 0.65, 0.2, 0.1, 0.4, 0.58]
+    groups = ['P'] * 5 + ['N'] * 5
+    m = binary_metrics(labels, scores, threshold=0.6, groups=groups)
+    assert (m['count'], m['positive_rate']) == (10, 0.5)
+    assert m['accuracy'] == pytest.approx(0.7) and m['precision'] == pytest.approx(0.75)
+    assert m['recall_cross'] == pytest.approx(0.6) and m['recall_not_cross'] == pytest.approx(0.8)
+    assert m['f1'] == pytest.approx(6 / 9) and m['balanced_accuracy'] == pytest.approx(0.7)
+    assert m['auc'] == pytest.approx(0.8) and m['trivial_f1'] == pytest.approx(2 / 3)
+    # the interval is taken at the same threshold (at 0.5 balanced accuracy would be 0.6)
+    assert m['ci95']['balanced_accuracy'] == pytest.approx([0.7, 0.7])
+    assert m['ci95']['auc'] == pytest.approx([0.8, 0.8]) and m['ci95']['groups'] == 2
+
+
+def test_binary_metrics_of_no_windows_is_nan_with_an_empty_interval():
+    m = binary_metrics([], [], groups=[])
+    assert m['count'] == 0
+    for key in ('positive_rate', 'accuracy', 'f1', 'auc', 'balanced_accuracy', 'precision',
+                'trivial_accuracy', 'trivial_f1'):
+        assert math.isnan(m[key]), key
+    assert m['ci95']['groups'] == 0 and set(m['ci95']) == {'auc', 'balanced_accuracy', 'groups'}
+    assert all(math.isnan(v) for v in m['ci95']['auc'] + m['ci95']['balanced_accuracy'])
+    assert len(m['ci95']['auc']) == len(m['ci95']['balanced_accuracy']) == 2
+
+
+def test_average_precision_takes_the_precision_envelope():
+    # ranked misses first: precision 0, 1/2, 2/3 at recall 0, 1/2, 1. VOC's AP takes, at each
+    # recall, the best precision at that recall or beyond: 2/3 at both steps
+    assert average_precision([0.9, 0.8, 0.7], [0, 1, 1], 2) == pytest.approx(2 / 3)
+    # beyond the last hit the envelope is 0: a late miss costs nothing
+    assert average_precision([0.9, 0.8], [1, 0], 1) == pytest.approx(1.0)
+    # half the truths found, in first place
+    assert average_precision([0.9], [1], 2) == pytest.approx(0.5)
+
+
+def test_roc_curve_needs_both_classes():
+    for labels in ([1, 1], [0, 0]):
+        with pytest.raises(ValueError, match='^ROC needs both classes$'):
+            roc_curve(labels, [0.2, 0.3])
+    # one window of each class at one score: a single step from (0, 0) to (1, 1)
+    fpr, tpr = roc_curve([1, 0], [0.5, 0.5])
+    assert fpr.tolist() == [0.0, 1.0] and tpr.tolist() == [0.0, 1.0]

@@ -66,3 +66,40 @@ def test_sampler_due_matches_decide_without_changing_state():
         due = sampler.due(stamp)
         assert due == sampler.due(stamp)  # no state change
         assert due == (sampler.decide(stamp, (1, 1))[0] != SKIP)
+
+
+def test_sampler_accepts_the_edges_of_its_arguments_and_refuses_past_them():
+    assert FrameSampler(0.5).period == 2.0  # a rate under 1 fps is a rate
+    assert FrameSampler(10.0, tolerance=0.0).tolerance == 0.0
+    with pytest.raises(ValueError, match='0 <= tolerance < 1'):
+        FrameSampler(10.0, tolerance=1.0)
+
+
+def test_sampler_takes_a_frame_exactly_one_tolerated_period_late_or_early():
+    # 4 fps, tolerance 0.5: a frame 0.125 s after the last is due, exactly (binary fractions)
+    sampler = FrameSampler(4.0, tolerance=0.5)
+    sampler.decide(0.0, (4, 4))
+    assert sampler.due(0.125) and sampler.decide(0.125, (4, 4)) == (TAKE, '')
+    assert not sampler.due(0.1875) and sampler.decide(0.1875, (4, 4)) == (SKIP, '')
+
+
+def test_sampler_calls_a_gap_of_exactly_one_and_a_half_periods_late_not_bridged():
+    # 4 fps: 1.5 periods is 0.375 s, exactly; max_gap_s under it changes nothing there
+    for max_gap_s in (0.25, 1.0):
+        sampler = FrameSampler(4.0, max_gap_s=max_gap_s)
+        sampler.decide(0.0, (4, 4))
+        assert sampler.decide(0.375, (4, 4)) == (TAKE, '')
+
+
+def test_sampler_skips_a_repeated_stamp_and_resets_on_one_going_back():
+    sampler = FrameSampler(10.0)
+    sampler.decide(1.0, (4, 4))
+    assert not sampler.due(1.0) and sampler.decide(1.0, (4, 4)) == (SKIP, '')
+    assert sampler.decide(0.5, (4, 4)) == (RESET, 'stamp went back 0.500 s')
+
+
+def test_sampler_reset_makes_any_stamp_due_again():
+    sampler = FrameSampler(10.0)
+    sampler.decide(5.0, (4, 4))
+    sampler.reset()
+    assert sampler.due(5.01) and sampler.decide(5.01, (8, 8)) == (RESET, 'first frame')

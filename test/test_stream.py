@@ -6,6 +6,7 @@ from pedmtl_ros.engine import FrameResult, PedestrianRecord
 from pedmtl_ros.sampling import BRIDGE, RESET, TAKE
 from pedmtl_ros.schema import INTENT_DTYPE
 from pedmtl_ros.stream import Camera, intent_rows, PedestrianStream
+from pedmtl_ros.tracking import IoUTracker
 import pytest
 
 
@@ -49,12 +50,14 @@ class FakeEngine:
     def __init__(self, length):
         self.length = length
         self.frames = self.resets = 0
+        self.calls = []  # (image, size) of every frame processed
 
     def reset(self):
         self.frames = 0
         self.resets += 1
 
     def process(self, image, size):
+        self.calls.append((image, size))
         self.frames += 1
         ready = self.frames >= self.length
         record = _record((10, 10, 20, 40), 0.7 if ready else math.nan, 1 if ready else 255)
@@ -91,3 +94,26 @@ def test_pedestrian_stream_restart_forgets_window_and_tracks():
     frame = stream.feed(None, (40, 60), 5.2)  # after a restart: a first frame again
     assert frame.decision == RESET and frame.reason == 'first frame'
     assert int(frame.table['track_id'][0]) == 2 and stream.resets == 0
+
+
+def test_pedestrian_stream_counts_and_passes_on_what_it_was_given():
+    engine, tracker = FakeEngine(length=2), IoUTracker()
+    stream = PedestrianStream(engine, fps=10.0, max_gap_s=0.3, tracker=tracker)
+    assert stream.tracker is tracker and stream.reset_reason == ''
+    assert stream.due(1.0) == stream.sampler.due(1.0) is True
+    image = object()
+    first = stream.feed(image, (40, 60), 1.0)
+    assert engine.calls == [(image, (40, 60))] and first.result.buffer_fill == 1
+    assert not stream.due(1.01)  # a frame 10 ms later is not due at 10 fps
+    # two skips; a 0.4 s gap resets under max_gap_s 0.3 (not under the default 0.5); a new
+    # size resets too
+    assert stream.feed(image, (40, 60), 1.01) is None
+    assert stream.feed(image, (40, 60), 1.02) is None
+    decisions = [stream.feed(image, size, stamp)
+                 for size, stamp in (((40, 60), 1.4), ((40, 60), 1.5), ((30, 60), 1.6))]
+    assert [(f.decision, f.reason) for f in decisions] == [
+        (RESET, 'gap of 0.400 s (> max_gap_s 0.3 s)'), (TAKE, ''),
+        (RESET, 'resolution changed from (40, 60) to (30, 60)')]
+    assert (stream.processed, stream.skipped, stream.resets) == (4, 2, 2)
+    # frames with an unknown window: the first and each first after a reset (3 of 4)
+    assert stream.unknown_frames == 3
