@@ -80,7 +80,7 @@ class DetectorNode(LifecycleNode):
         self._warned = {}
         self._large_reported = set()  # 'input', 'annotated': each warned about once
         self._qos_reported = False
-        self.stats = {'processed': 0, 'bad': 0, 'ahead_waits': 0, 'inline_rolls': 0,
+        self.stats = {'bad': 0, 'ahead_waits': 0, 'inline_rolls': 0,
                       'processing_ms': math.nan, 'latency_ms': math.nan}
         self.reset_times = deque(maxlen=100)  # monotonic times of the window's resets
         # (pipeline latency, its parts) and the engine's stages of the last frames, for
@@ -169,12 +169,8 @@ class DetectorNode(LifecycleNode):
         :param state: the state before
         :returns: ``SUCCESS``
         """
-        self._active.clear()
-        with self._frame_lock:  # no frame under way
-            if self.intake is not None:
-                self.intake.close()
-                self.intake = None
-            self._restart = True  # the worker forgets the stream before its next frame
+        self._stop_intake()
+        self._restart = True  # the worker forgets the stream before its next frame
         return super().on_deactivate(state)
 
     def on_cleanup(self, state):
@@ -222,12 +218,15 @@ class DetectorNode(LifecycleNode):
 
     def close(self):
         """Stop taking images and stop the worker (the engine closes on it)."""
+        self._stop_intake()
+        self._stop_worker()
+
+    def _stop_intake(self):
         self._active.clear()
-        with self._frame_lock:
+        with self._frame_lock:  # no frame under way
             if self.intake is not None:
                 self.intake.close()
                 self.intake = None
-        self._stop_worker()
 
     def _stop_worker(self):
         if self._worker is not None:
@@ -430,7 +429,6 @@ class DetectorNode(LifecycleNode):
         with self._timings_lock:
             self.timings.append((self.stats['latency_ms'],) + parts)
             self.engine_stages.append(stages)
-        self.stats['processed'] += 1
         self.stats['ahead_waits'] += 'ahead_wait' in stages
         self.stats['inline_rolls'] += 'roll_inline' in stages
         if self.image_pub.get_subscription_count():
@@ -473,7 +471,7 @@ class DetectorNode(LifecycleNode):
                   'pipeline_latency_ms': f'{s["latency_ms"]:.2f}',
                   'transport': intake.chosen or 'auto (none yet)',
                   'received': str(counts.received), 'dropped': str(counts.dropped),
-                  'processed': str(s['processed']),
+                  'processed': str(stream.processed),
                   'skipped_by_rate': str(counts.skipped + stream.skipped),
                   'bad_input': str(s['bad']), 'window_resets': str(stream.resets),
                   'gaps_bridged': str(stream.bridged),
