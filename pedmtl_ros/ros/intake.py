@@ -179,7 +179,7 @@ class ImageIntake:
         """
         # rclpy's own wait_for_message waits and takes this way (_rclpy.WaitSet and the
         # subscription handle's take_message); the events are rclpy's EventHandler waitables
-        live = [(name, sub) for name, sub in list(self.subscriptions.items())
+        live = [(name, sub) for name, sub in self.subscriptions.items()
                 if self.chosen in (None, name)]
         before = self.counts.taken
         item, first = None, None
