@@ -152,3 +152,17 @@ def test_pie_min_height_scales_with_frame_height(tmp_path):
     path.write_text(cvat_xml(CvatVideo('video_0001', 40, 960, 540, video.tracks)))
     tall = dataset.intention_tracks('test', min_height=120)  # 60 px at 540 rows
     assert [len(t.frames) for t in tall] == [18, 25]
+
+
+def test_pie_label_is_intention_above_one_half_and_one_half_is_not(tmp_path):
+    # PIEPredict's rule, intention_prob > 0.5, on hand-written attributes (no ../shared)
+    path = tmp_path / 'video_0001_attributes.xml'
+    rows = ''.join(
+        f'<pedestrian id="1_1_{n}" intention_prob="{p}" crossing="0" crossing_point="10" '
+        'critical_point="9" exp_start_point="1" num_lanes="2" age="adult" gender="male" '
+        'intersection="T" signalized="n/a" traffic_direction="OW" />'
+        for n, p in enumerate(('0.5', '0.5000001', '0.4999999', '1', '0'), 1))
+    path.write_text(f'<ped_attributes>{rows}</ped_attributes>')
+    labels = {ped: a.intends_to_cross for ped, a in pie.read_attributes(path).items()}
+    assert labels == {'1_1_1': False, '1_1_2': True, '1_1_3': False, '1_1_4': True,
+                      '1_1_5': False}
