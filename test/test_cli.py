@@ -191,3 +191,41 @@ def test_baseline_patience_follows_the_box_source(capsys, tmp_path, monkeypatch,
     code, _, err = _run(capsys, 'baseline', tmp_path, *argv)
     assert code == 2 and 'stopped before training' in err
     assert seen['patience'] == patience
+
+
+@pytest.fixture
+def short_clip(tmp_path):
+    # a set03 video of 60 annotated frames whose clip keeps only its first 30
+    from pedmtl_ros.data.synthetic import generate, SynthConfig
+    root = tmp_path / 'short'
+    generate(root, SynthConfig(videos=1, seconds=2.0, width=192, height=128, seed=3,
+                               sets=('set03',), pedestrians=(2, 3)))
+    clip = root / 'PIE_clips' / 'set03' / 'video_0001.mp4'
+    capture = cv2.VideoCapture(str(clip))
+    frames = [capture.read()[1] for _ in range(30)]
+    capture.release()
+    writer = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*'mp4v'), 30.0, (192, 128))
+    for frame in frames:
+        writer.write(frame)
+    writer.release()
+    return root, clip
+
+
+def test_a_clip_shorter_than_its_annotations_is_reported_and_refused(capsys, tmp_path,
+                                                                     short_clip, tiny_model):
+    root, clip = short_clip
+    line = (f'{clip}: the clip has 30 frames, its annotations (video_0001_annt.xml) 60: a '
+            'truncated download? fetch the clip again')
+    code, out, _ = _run(capsys, 'info', root)
+    assert code == 0
+    assert 'warning: set03/video_0001: the clip has 30 frames, its annotations 60; train, eval ' \
+           'and bag refuse it' in out
+    out_bag = tmp_path / 'bag'
+    assert _run(capsys, 'bag', root, out_bag) == (2, '', f'pedmtl: error: {line}\n')
+    assert not out_bag.exists() and list(tmp_path.glob('.bag.*')) == []
+    checkpoint = tmp_path / 'tiny.safetensors'
+    save_checkpoint(checkpoint, tiny_model, fps=10.0)
+    cache = tmp_path / 'cache'
+    assert _run(capsys, 'eval', root, '--checkpoint', checkpoint, '--cache', cache) == \
+        (2, '', f'pedmtl: error: {line}\n')
+    assert not cache.exists() or list(cache.iterdir()) == []  # nothing decoded

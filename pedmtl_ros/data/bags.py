@@ -268,7 +268,8 @@ def make_pie_bag(root, out, set_id=None, video_id=None, start=0, end=None, compr
     :param calibration: the camera calibration
     :param progress: draw a progress bar
     :returns: ``(set_id, video_id, frames written)``
-    :raises InputError: when the video, its boxes or its attributes are missing or malformed
+    :raises InputError: when the video, its boxes or its attributes are missing or malformed,
+        or the clip is shorter than its annotations
     """
     dataset = pie.PieDataset(root)
     if set_id is None:
@@ -286,6 +287,7 @@ def make_pie_bag(root, out, set_id=None, video_id=None, start=0, end=None, compr
     if not clip.is_file():
         raise InputError(str(clip), 'no such video file')
     boxes = dataset.annotations(set_id, video_id)
+    dataset.check_clip(set_id, video_id, boxes.num_frames)
     attributes = dataset.attributes(set_id, video_id)
     tracks = [t for t in boxes.tracks if t.label == 'pedestrian']
     ids = {t.object_id: n for n, t in enumerate(sorted(tracks, key=lambda t: t.object_id), 1)}

@@ -248,9 +248,11 @@ def video_targets(dataset, set_id, video_id):
     :param set_id: ``setXX``
     :param video_id: ``video_XXXX``
     :returns: a :class:`VideoTargets`
-    :raises InputError: when the annotations are malformed
+    :raises InputError: when the annotations are malformed, or the clip is shorter than they
+        are (:meth:`~pedmtl_ros.data.pie.PieDataset.check_clip`)
     """
     video = dataset.annotations(set_id, video_id)
+    dataset.check_clip(set_id, video_id, video.num_frames)
     attributes = (dataset.attributes(set_id, video_id)
                   if dataset.attributes_path(set_id, video_id).is_file() else {})
     per_frame = {}

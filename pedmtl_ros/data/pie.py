@@ -275,6 +275,45 @@ class PieDataset:
         """
         return self._file('clip', set_id, video_id)
 
+    def clip_frames(self, set_id, video_id):
+        """
+        Count a clip's frames, as its container records them.
+
+        :param set_id: ``setXX``
+        :param video_id: ``video_XXXX``
+        :returns: the count, or ``None`` without a clip
+        :raises InputError: when the clip cannot be opened as a video
+        """
+        clip = self.clip_path(set_id, video_id)
+        if not clip.is_file():
+            return None
+        import cv2
+        capture = cv2.VideoCapture(str(clip))
+        try:
+            if not capture.isOpened():
+                raise InputError(str(clip), 'not a readable video')
+            return int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        finally:
+            capture.release()
+
+    def check_clip(self, set_id, video_id, annotated_frames):
+        """
+        Refuse a clip shorter than its annotations, before anything decodes it.
+
+        :param set_id: ``setXX``
+        :param video_id: ``video_XXXX``
+        :param annotated_frames: the frame count its box annotations give
+        :returns: the clip's frame count (``None`` without a clip)
+        :raises InputError: one line naming the clip and both counts, when the clip has fewer
+        """
+        frames = self.clip_frames(set_id, video_id)
+        if frames is not None and frames < annotated_frames:
+            raise InputError(str(self.clip_path(set_id, video_id)),
+                             f'the clip has {frames} frames, its annotations '
+                             f'({self.annotation_path(set_id, video_id).name}) '
+                             f'{annotated_frames}: a truncated download? fetch the clip again')
+        return frames
+
     def annotation_path(self, set_id, video_id):
         """
         Give a video's box annotation path.

@@ -41,17 +41,15 @@ def _count_boxes(video, classes, peds):
     peds['frames'] += len(per_frame)
 
 
-def _video_frames(dataset, set_id, video_id, boxes):
-    if boxes is not None:
-        return boxes.num_frames
-    clip = dataset.clip_path(set_id, video_id)
-    if clip.is_file():
-        import cv2
-        capture = cv2.VideoCapture(str(clip))
-        count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
-        capture.release()
-        return count
-    return None
+def _video_frames(dataset, set_id, video_id, boxes, mismatches):
+    # the annotated frame count, else the clip's; a clip whose count differs is listed
+    clip = dataset.clip_frames(set_id, video_id)
+    if boxes is None:
+        return clip
+    if clip is not None and clip != boxes.num_frames:
+        mismatches.append({'video': f'{set_id}/{video_id}', 'clip_frames': clip,
+                           'annotated_frames': boxes.num_frames})
+    return boxes.num_frames
 
 
 def summarize_pie(root):
@@ -70,6 +68,7 @@ def summarize_pie(root):
     splits = {}
     classes = Counter()
     peds = Counter()
+    mismatches = []
     for split, sets in pie.SPLITS.items():
         row = Counter()
         windows_from = set()
@@ -81,7 +80,7 @@ def summarize_pie(root):
                 if dataset.annotation_path(set_id, video_id).is_file():
                     boxes = dataset.annotations(set_id, video_id)
                     _count_boxes(boxes, classes, peds)
-                frames = _video_frames(dataset, set_id, video_id, boxes)
+                frames = _video_frames(dataset, set_id, video_id, boxes, mismatches)
                 if frames is None:
                     frames_known = False
                 else:
@@ -116,6 +115,7 @@ def summarize_pie(root):
             'windows_from': '+'.join(sorted(windows_from)) or None,
             'trivial_accuracy': accuracy, 'trivial_f1': f1}
     return {'layout': 'pie', 'root': str(root), 'splits': splits,
+            'clip_mismatches': mismatches,
             'boxes_per_class': dict(sorted(classes.items())),
             'pedestrians_per_annotated_frame': _per_frame(peds)}
 
@@ -195,6 +195,14 @@ def format_summary(summary):
         if 'trivial_accuracy' in row and row.get('windows'):
             lines.append(f'    always-cross baseline on these windows: accuracy '
                          f'{row["trivial_accuracy"]:.1%}, F1 {row["trivial_f1"]:.3f}')
+        if 'attributes' in (row.get('windows_from') or ''):
+            lines.append('    windows counted from the attributes alone, as if every frame '
+                         'from exp_start_point to critical_point had a box')
+    for m in summary.get('clip_mismatches', []):
+        shorter = m['clip_frames'] < m['annotated_frames']
+        lines.append(f'  warning: {m["video"]}: the clip has {m["clip_frames"]} frames, its '
+                     f'annotations {m["annotated_frames"]}' +
+                     ('; train, eval and bag refuse it' if shorter else ''))
     if summary['boxes_per_class']:
         lines.append('  boxes per class: ' + ', '.join(
             f'{k} {v}' for k, v in summary['boxes_per_class'].items()))
