@@ -166,3 +166,26 @@ def test_pie_label_is_intention_above_one_half_and_one_half_is_not(tmp_path):
     labels = {ped: a.intends_to_cross for ped, a in pie.read_attributes(path).items()}
     assert labels == {'1_1_1': False, '1_1_2': True, '1_1_3': False, '1_1_4': True,
                       '1_1_5': False}
+
+
+def test_pie_check_clip_refuses_only_a_clip_shorter_than_its_annotations(tmp_path):
+    import cv2
+    root = tmp_path / 'pie'
+    clip = root / 'PIE_clips' / 'set03' / 'video_0001.mp4'
+    clip.parent.mkdir(parents=True)
+    writer = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*'mp4v'), 30.0, (64, 48))
+    for _ in range(12):
+        writer.write(np.zeros((48, 64, 3), np.uint8))
+    writer.release()
+    dataset = pie.PieDataset(root)
+    assert dataset.clip_frames('set03', 'video_0001') == 12
+    assert dataset.clip_frames('set03', 'video_0002') is None  # no clip: nothing to check
+    assert dataset.check_clip('set03', 'video_0001', 12) == 12
+    assert dataset.check_clip('set03', 'video_0001', 10) == 12  # longer: the frames are there
+    assert dataset.check_clip('set03', 'video_0002', 10) is None
+    with pytest.raises(InputError, match=r'the clip has 12 frames, its annotations '
+                                         r'\(video_0001_annt.xml\) 13: a truncated download'):
+        dataset.check_clip('set03', 'video_0001', 13)
+    clip.write_bytes(b'not a video')
+    with pytest.raises(InputError, match='not a readable video'):
+        dataset.clip_frames('set03', 'video_0001')
