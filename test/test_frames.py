@@ -169,3 +169,44 @@ def test_window_samples_stride_sets_the_window_starts(mini):
     assert set(protocol) < set(dense)
     with pytest.raises(ValueError, match='stride must be >= 1'):
         window_samples(mini, targets, 'train', step=3, seq_len=4, stride=0)
+
+
+def test_frame_cache_reads_an_h264_clip_as_real_pie_clips_are(mini, tmp_path):
+    # PIE's clips are H.264 MP4s; mini-PIE writes mp4v. Re-encode one clip with H.264 (PyAV's
+    # libx264) and read it through the same path: every frame, each close to the mp4v one
+    av = pytest.importorskip('av')
+    import shutil
+    root = tmp_path / 'h264'
+    shutil.copytree(mini.root, root)
+    clip = root / 'PIE_clips' / 'set01' / 'video_0001.mp4'
+    source = FrameCache(mini, tmp_path / 'a', (64, 96), fps=30).frames('set01', 'video_0001')
+    import cv2
+    capture = cv2.VideoCapture(str(mini.clip_path('set01', 'video_0001')))
+    frames = []
+    while True:
+        ok, bgr = capture.read()
+        if not ok:
+            break
+        frames.append(np.ascontiguousarray(bgr[..., ::-1]))
+        frames[-1][:32, :32] = 20 + 2 * len(frames)  # the frame's number, as a grey corner
+    capture.release()
+    with av.open(str(clip), 'w') as out:
+        stream = out.add_stream('libx264', rate=30)
+        stream.width, stream.height, stream.pix_fmt = 192, 128, 'yuv420p'
+        stream.options = {'crf': '10'}
+        for rgb in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(
+                    np.ascontiguousarray(rgb), format='rgb24')):
+                out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+    dataset = pie.PieDataset(root)
+    assert dataset.clip_frames('set01', 'video_0001') == len(frames) == 90
+    decoded = FrameCache(dataset, tmp_path / 'b', (64, 96), fps=30).frames('set01', 'video_0001')
+    assert decoded.shape == source.shape
+    # every frame, in order: the corner, 16 x 16 at the cache's size, reads its number
+    corners = decoded[:, 2:14, 2:14].mean(axis=(1, 2, 3))
+    np.testing.assert_allclose(corners, 22 + 2 * np.arange(90), atol=2)
+    # and the rest of the picture is the clip's, two lossy codecs apart
+    error = np.abs(decoded[:, 20:].astype(np.int16) - source[:, 20:].astype(np.int16))
+    assert error.mean(axis=(1, 2, 3)).max() < 6
