@@ -75,7 +75,7 @@ def _header(store, nanos):
     time_type = store.types['builtin_interfaces/msg/Time']
     header_type = store.types['std_msgs/msg/Header']
     return header_type(stamp=time_type(sec=nanos // 10**9, nanosec=nanos % 10**9),
-                       frame_id=FRAME_ID), nanos
+                       frame_id=FRAME_ID)
 
 
 def ground_truth_table(tracks, attributes, ids, frame, scale, calibration):
@@ -188,7 +188,7 @@ def write_frames_bag(out, frames, compressed=False, truth=None, calibration=PIE_
             for offset, rgb in enumerate(frames):
                 index = first_frame + offset
                 nanos = epoch_s * 10**9 + round(index * 1e9 / fps)
-                header, nanos = _header(store, nanos)
+                header = _header(store, nanos)
                 bgr = resize_frame(np.ascontiguousarray(rgb[..., ::-1]), BAG_SIZE)
                 if compressed:
                     ok, jpeg = cv2.imencode('.jpg', bgr, [cv2.IMWRITE_JPEG_QUALITY, 90])
