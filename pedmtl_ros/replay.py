@@ -23,9 +23,8 @@ import math
 
 import cv2
 import numpy as np
-from pedmtl_ros.data.bags import read_bag, TRUTH_TOPIC
+from pedmtl_ros.data.bags import read_bag, table_from_cloud, TRUTH_TOPIC
 from pedmtl_ros.errors import InputError
-from pedmtl_ros.schema import INTENT_DTYPE, INTENT_FIELDS
 from pedmtl_ros.stream import Camera, PedestrianStream
 from pedmtl_ros.tracking import iou_matrix
 
@@ -85,10 +84,10 @@ def read_stream(bag):
         elif kind == 'sensor_msgs__msg__CameraInfo' and camera is None and msg.k[0] > 0:
             camera = Camera((msg.k[0], msg.k[4], msg.k[2], msg.k[5]), (msg.height, msg.width))
         elif topic == TRUTH_TOPIC:
-            fields = tuple((f.name, f.offset, f.datatype, f.count) for f in msg.fields)
-            if fields != INTENT_FIELDS:
-                raise InputError(str(bag), f'{TRUTH_TOPIC} fields differ from the intent schema')
-            truth[stamp] = np.frombuffer(bytes(msg.data), dtype=INTENT_DTYPE).copy()
+            try:
+                truth[stamp] = table_from_cloud(msg)
+            except ValueError as exc:
+                raise InputError(str(bag), f'{TRUTH_TOPIC}: {exc}') from None
     if not frames:
         raise InputError(str(bag), 'the bag holds no images')
     frames.sort(key=lambda frame: frame[0])
