@@ -24,6 +24,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from pedmtl_ros.checkpoint import default_checkpoint, load_checkpoint
 from pedmtl_ros.engine import pin_malloc, StreamingEngine
 from pedmtl_ros.errors import MessageError, PedmtlError
+from pedmtl_ros.geometry import PIE_SIZE
 from pedmtl_ros.ros import conversions
 from pedmtl_ros.ros.diagnostics import (diagnostic_array, engine_stage_summary, ENGINE_STAGES,
                                         health, timing_summary, TIMING_WINDOW)
@@ -374,7 +375,8 @@ class DetectorNode(LifecycleNode):
         if self.camera_info is not None:
             intrinsics, size = self.camera_info
         else:
-            intrinsics, size = (p['fx'], p['fy'], p['cx'], p['cy']), (1080, 1920)
+            # the fx..cy parameters are in pixels of PIE's 1920x1080
+            intrinsics, size = (p['fx'], p['fy'], p['cx'], p['cy']), PIE_SIZE
         return Camera(intrinsics, size, p['camera_height'], p['camera_pitch'])
 
     def process_frame(self, data, reader, received, received_perf):
